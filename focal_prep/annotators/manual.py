@@ -1,0 +1,55 @@
+"""``manual``: import annotations a person wrote (or the demo's ground truth).
+
+File format (JSON; docs/annotations.md)::
+
+    {"format": "focal-prep/manual-annotations@1",
+     "episodes": {"0": [{"start": 0, "description": "pick up the bowl", "entities": ["bowl"]},
+                        {"start": 23, "description": "place the bowl on the plate"}]}}
+
+``entities`` may be left out: the task manifest's entities of that subtask are used.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from ..config import TaskSpec
+from ..errors import DataError
+from ..hashing import sha256_file
+from ..sources import DatasetSource, EpisodeInfo
+from .base import AnnotationRecord, Subtask, validate_record
+
+FORMAT = "focal-prep/manual-annotations@1"
+
+
+class ManualAnnotator:
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        if not self.path.exists():
+            raise DataError("manual annotation file not found", file=str(self.path))
+        try:
+            self.data = json.loads(self.path.read_text())
+        except json.JSONDecodeError as e:
+            raise DataError(f"invalid JSON: {e}", file=str(self.path)) from None
+        if self.data.get("format") != FORMAT:
+            raise DataError(f"format must be {FORMAT!r}", file=str(self.path), field="format")
+
+    def identity(self) -> dict[str, Any]:
+        return {"kind": "manual", "model": None, "prompt_version": None, "file_sha256": sha256_file(self.path)}
+
+    def annotate(self, source: DatasetSource, episode: EpisodeInfo, task: TaskSpec) -> AnnotationRecord:
+        ep = episode.episode_index
+        rows = self.data.get("episodes", {}).get(str(ep))
+        if rows is None:
+            raise DataError("no annotation for this episode", file=str(self.path), episode=ep)
+        starts = [int(r["start"]) for r in rows]
+        subtasks = []
+        for i, r in enumerate(rows):
+            spec_ents = task.subtasks[i].entities if i < len(task.subtasks) else []
+            end = (starts[i + 1] - 1) if i + 1 < len(starts) else episode.length - 1
+            subtasks.append(Subtask(i, r.get("description", ""), starts[i], end, list(r.get("entities", spec_ents))))
+        rec = AnnotationRecord(ep, task.task, episode.length, subtasks, self.identity(), raw_response=rows)
+        validate_record(rec, task, file=str(self.path))
+        return rec

@@ -1,0 +1,1 @@
+"""Small datasets that focal-prep makes itself, for tests and the README's demo."""

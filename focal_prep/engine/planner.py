@@ -1,0 +1,199 @@
+"""The plan: for every (stage, unit) its fingerprint, whether it is cached, and why not.
+
+fingerprint = sha256(stage name, stage code version, resolved stage parameters,
+upstream unit fingerprints, the episode's content fingerprint). A changed parameter thus
+changes that stage's fingerprints and, through them, every downstream fingerprint.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from ..config import RunConfig
+from ..hashing import sha256_json
+from ..sources import EpisodeInfo
+from .stage import Stage, StageSpec, load_stage_specs
+from .store import UnitStore, unit_key
+
+
+@dataclass
+class PlannedUnit:
+    stage: str
+    unit: str
+    episode: int | None
+    fingerprint: str
+    inputs: dict[str, Any]
+    status: str  # "cached" | "run" | "excluded" | "blocked" | "skipped"
+    reason: str = ""
+
+
+@dataclass
+class Plan:
+    config: RunConfig
+    specs: list[StageSpec]
+    selected: list[str]
+    episodes: list[EpisodeInfo]
+    units: dict[str, list[PlannedUnit]] = field(default_factory=dict)
+    store: UnitStore | None = None
+
+    def spec(self, name: str) -> StageSpec:
+        return next(s for s in self.specs if s.name == name)
+
+    def counts(self, stage: str) -> dict[str, int]:
+        out: dict[str, int] = {}
+        for u in self.units.get(stage, []):
+            out[u.status] = out.get(u.status, 0) + 1
+        return out
+
+    def describe(self) -> str:
+        lines = [f"plan for {self.config.source_path} ({len(self.episodes)} episodes)"]
+        for name in self.selected:
+            c = self.counts(name)
+            summary = ", ".join(f"{v} {k}" for k, v in sorted(c.items())) or "no units"
+            lines.append(f"  {name}: {summary}")
+            for u in self.units.get(name, []):
+                if u.status != "cached":
+                    lines.append(f"    {u.unit} [{u.fingerprint[:12]}] {u.status}: {u.reason}")
+        return "\n".join(lines)
+
+
+def _diff(old: dict[str, Any], new: dict[str, Any], prefix: str = "") -> list[str]:
+    out = []
+    for k in sorted(set(old) | set(new)):
+        a, b = old.get(k, "<absent>"), new.get(k, "<absent>")
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _diff(a, b, f"{prefix}{k}.")
+        elif a != b:
+            out.append(f"{prefix}{k}: {_short(a)} -> {_short(b)}")
+    return out
+
+
+def _short(v: Any) -> str:
+    s = str(v)
+    return s if len(s) <= 40 else s[:37] + "..."
+
+
+def _why(old: dict[str, Any] | None, inputs: dict[str, Any]) -> str:
+    if old is None:
+        return "no earlier result"
+    prev = old.get("inputs", {})
+    if prev.get("code_version") != inputs["code_version"]:
+        return f"stage code version changed {prev.get('code_version')} -> {inputs['code_version']}"
+    if prev.get("episode") != inputs["episode"]:
+        return "episode content changed"
+    if prev.get("extra") != inputs.get("extra"):
+        return "per-episode input changed: " + ", ".join(k for k in (inputs.get("extra") or {}) if (prev.get("extra") or {}).get(k) != inputs["extra"][k])
+    changes = _diff(prev.get("params", {}), inputs["params"])
+    if changes:
+        return "parameter changed: " + "; ".join(changes[:3])
+    ups = [k for k in inputs["upstream"] if prev.get("upstream", {}).get(k) != inputs["upstream"][k]]
+    if ups:
+        return f"upstream changed: {', '.join(ups)}"
+    return "inputs changed"
+
+
+def select_stages(specs: list[StageSpec], stage: str | None, until: str | None) -> tuple[list[str], set[str]]:
+    """Stages to plan, and the ones the user asked for. ``--stage X`` plans X and its upstream
+    (upstream units already cached are not recomputed); ``--until X`` runs every stage up to
+    and including X in DAG order."""
+    names = [s.name for s in specs]
+    by = {s.name: s for s in specs}
+    for n in (stage, until):
+        if n is not None and n not in by:
+            raise KeyError(f"unknown stage {n!r}; stages: {', '.join(names)}")
+    if stage is not None:
+        need: set[str] = set()
+
+        def up(n: str) -> None:
+            if n not in need:
+                need.add(n)
+                for m in by[n].needs:
+                    up(m)
+
+        up(stage)
+        return [n for n in names if n in need], {stage}
+    if until is not None:
+        sel = names[: names.index(until) + 1]
+        return sel, set(sel)
+    return names, set(names)
+
+
+def build_plan(
+    config: RunConfig,
+    *,
+    stage: str | None = None,
+    until: str | None = None,
+    episodes: list[int] | None = None,
+    force: bool = False,
+    all_episodes: list[EpisodeInfo] | None = None,
+) -> Plan:
+    from ..sources import open_source
+
+    specs = load_stage_specs()
+    selected, requested = select_stages(specs, stage, until)
+    if all_episodes is None:
+        d = config.dataset
+        all_episodes = open_source(config.path(d.root), d.format, d.timestamp_tolerance_s, d.repo_id).episodes()
+    chosen = all_episodes
+    if episodes is not None:
+        known = {e.episode_index for e in all_episodes}
+        unknown = sorted(set(episodes) - known)
+        if unknown:
+            raise KeyError(f"episodes {unknown} are not in the dataset (it has {len(known)} episodes)")
+        chosen = [e for e in all_episodes if e.episode_index in set(episodes)]
+    store = UnitStore(config.path(config.output_root))
+    plan = Plan(config=config, specs=specs, selected=selected, episodes=chosen, store=store)
+    stages: dict[str, Stage] = {s.name: s.load_class()() for s in specs if s.name in selected}
+
+    for name in selected:
+        spec = plan.spec(name)
+        st = stages[name]
+        params = st.params(config)
+        base = {"stage": name, "code_version": st.version, "params": params}
+        units: list[PlannedUnit] = []
+        if spec.unit == "episode":
+            for ep in chosen:
+                upstream = {n: _ep_unit(plan, n, ep.episode_index).fingerprint for n in spec.needs}
+                inputs = {**base, "upstream": upstream, "episode": ep.fingerprint, "extra": st.unit_inputs(config, ep)}
+                units.append(_plan_unit(plan, spec, ep.episode_index, inputs, force and name in requested))
+        else:
+            if episodes is not None:
+                units.append(PlannedUnit(name, "dataset", None, "", {}, "skipped", "--episodes selects a subset; dataset-level stages need all episodes"))
+            else:
+                upstream = {n: {str(u.episode): u.fingerprint for u in plan.units[n]} if plan.spec(n).unit == "episode" else plan.units[n][0].fingerprint for n in spec.needs}
+                inputs = {**base, "upstream": upstream, "episode": None}
+                units.append(_plan_unit(plan, spec, None, inputs, force and name in requested))
+        plan.units[name] = units
+    _propagate(plan)
+    return plan
+
+
+def _ep_unit(plan: Plan, stage: str, ep: int) -> PlannedUnit:
+    return next(u for u in plan.units[stage] if u.episode == ep)
+
+
+def _plan_unit(plan: Plan, spec: StageSpec, ep: int | None, inputs: dict[str, Any], force: bool) -> PlannedUnit:
+    assert plan.store is not None
+    fp = sha256_json(inputs)
+    key = unit_key(ep)
+    rec = plan.store.load_record(spec.name, key, fp)
+    if rec is not None and not force:
+        if rec.get("excluded"):
+            if plan.config.on_bad_episode == "exclude":
+                return PlannedUnit(spec.name, key, ep, fp, inputs, "excluded", rec["excluded"])
+            return PlannedUnit(spec.name, key, ep, fp, inputs, "run", f"excluded earlier ({rec['excluded']}); on_bad_episode is 'fail'")
+        return PlannedUnit(spec.name, key, ep, fp, inputs, "cached", "")
+    reason = "--force" if (force and rec is not None) else _why(plan.store.latest_other_record(spec.name, key, fp), inputs)
+    return PlannedUnit(spec.name, key, ep, fp, inputs, "run", reason)
+
+
+def _propagate(plan: Plan) -> None:
+    """An episode excluded upstream is excluded downstream too (nothing to compute)."""
+    excluded: dict[int, str] = {}
+    for name in plan.selected:
+        for u in plan.units[name]:
+            if u.episode is not None and u.episode in excluded and u.status in ("run", "cached"):
+                u.status, u.reason = "excluded", f"excluded upstream: {excluded[u.episode]}"
+            if u.status == "excluded" and u.episode is not None:
+                excluded.setdefault(u.episode, u.reason)

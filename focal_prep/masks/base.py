@@ -1,0 +1,27 @@
+"""The mask-source interface: per-(frame, view, entity) masks in the dataset's orientation."""
+
+from __future__ import annotations
+
+from typing import Any, Protocol
+
+from ..sources import DatasetSource, EpisodeInfo
+from .storage import EpisodeMasks
+
+
+class MaskSource(Protocol):
+    def identity(self) -> dict[str, Any]:
+        """What produced the masks (kind, model or sidecar hash) for provenance and fingerprints."""
+        ...
+
+    def episode_masks(self, source: DatasetSource, episode: EpisodeInfo, views: list[str], entities: list[str]) -> EpisodeMasks:
+        """Binary masks of the whole visible entity for every frame, already in the dataset's
+        image orientation. A view where an entity is never visible simply has an empty mask."""
+        ...
+
+
+def make_mask_source(params: Any, config: Any) -> MaskSource:
+    if params.source == "sim":
+        from .sim import SimSidecarSource
+
+        return SimSidecarSource(config.path(params.sim.sidecar))
+    raise ValueError(f"mask source {params.source!r} has no masks to produce")

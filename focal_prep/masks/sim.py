@@ -1,0 +1,96 @@
+"""``sim`` mask source: simulator element segmentation saved in a lossless sidecar.
+
+Sidecar layout (written by ``focal_prep.demo``; a LIBERO/RoboCasa replay source would write
+the same from replayed states -> element segmentation -> entity lookup table):
+
+    <sidecar>/meta.json               {"format": "focal-prep/sim-sidecar@1", "entities": [...],
+                                       "views": {view: {"height", "width", "orientation"}},
+                                       "episodes": {"<index>": {"length": T}}}
+    <sidecar>/episode_<index:06d>.npz  seg|<view>: uint8 [T, H, W] (0 = no entity, i+1 =
+                                       entities[i]), as rendered
+
+``orientation`` says how the renderer's image relates to the dataset's: "none", "flipud"
+(OpenGL bottom-up), "rot180". Masks are brought into the dataset's orientation first.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..atomic import load_npz
+from ..errors import DataError
+from ..hashing import FileHashCache
+from ..sources import DatasetSource, EpisodeInfo
+from .storage import EpisodeMasks
+
+FORMAT = "focal-prep/sim-sidecar@1"
+ORIENTATIONS = {
+    "none": lambda a: a,
+    "flipud": lambda a: a[:, ::-1, :],
+    "rot180": lambda a: a[:, ::-1, ::-1],
+}
+
+
+class SimSidecarSource:
+    def __init__(self, root: Path) -> None:
+        self.root = Path(root)
+        meta_path = self.root / "meta.json"
+        if not meta_path.exists():
+            raise DataError("mask sidecar has no meta.json", file=str(meta_path))
+        self.meta = json.loads(meta_path.read_text())
+        if self.meta.get("format") != FORMAT:
+            raise DataError(f"unknown sidecar format {self.meta.get('format')!r} (expected {FORMAT!r})", file=str(meta_path), field="format")
+        self.entities: list[str] = list(self.meta["entities"])
+        self._hash = FileHashCache()
+
+    def identity(self) -> dict[str, Any]:
+        return {"kind": "sim", "format": FORMAT, "meta_sha256": self._hash(self.root / "meta.json")}
+
+    def episode_file(self, episode_index: int) -> Path:
+        return self.root / f"episode_{episode_index:06d}.npz"
+
+    def episode_fingerprint(self, episode_index: int) -> str:
+        p = self.episode_file(episode_index)
+        return self._hash(p) if p.exists() else "missing"
+
+    def check_dataset(self, n_episodes: int) -> None:
+        n = len(self.meta.get("episodes", {}))
+        if n != n_episodes:
+            raise DataError(f"sidecar describes {n} episodes but the dataset has {n_episodes}", file=str(self.root / "meta.json"))
+
+    def episode_masks(self, source: DatasetSource, episode: EpisodeInfo, views: list[str], entities: list[str]) -> EpisodeMasks:
+        ep = episode.episode_index
+        path = self.episode_file(ep)
+        meta_ep = self.meta.get("episodes", {}).get(str(ep))
+        if meta_ep is None or not path.exists():
+            raise DataError("the mask sidecar has no such episode", file=str(path), episode=ep)
+        unknown = [e for e in entities if e not in self.entities]
+        if unknown:
+            raise DataError(f"entities {unknown} are not in the sidecar's entity table {self.entities}", file=str(self.root / "meta.json"), episode=ep)
+        z = load_npz(path)
+        shapes = {v: (episode.cameras[v].height, episode.cameras[v].width) for v in views}
+        out = EpisodeMasks(episode.length, shapes)
+        for view in views:
+            key = f"seg|{view}"
+            vmeta = self.meta["views"].get(view)
+            if key not in z or vmeta is None:
+                raise DataError(f"the sidecar has no segmentation for view {view!r}", file=str(path), episode=ep, field=view)
+            seg = z[key]
+            if seg.shape[0] != episode.length:
+                raise DataError(f"sidecar has {seg.shape[0]} frames, the dataset episode has {episode.length}", file=str(path), episode=ep, field=view)
+            orient = vmeta.get("orientation", "none")
+            if orient not in ORIENTATIONS:
+                raise DataError(f"unknown orientation {orient!r}", file=str(self.root / "meta.json"), field=f"views.{view}.orientation")
+            seg = ORIENTATIONS[orient](seg)
+            if seg.shape[1:] != shapes[view]:
+                raise DataError(
+                    f"sidecar masks are {seg.shape[2]}x{seg.shape[1]}, the dataset's images are {shapes[view][1]}x{shapes[view][0]}",
+                    file=str(path), episode=ep, field=view,
+                )
+            for e in entities:
+                out.masks[(view, e)] = np.ascontiguousarray(seg == self.entities.index(e) + 1)
+        return out

@@ -1,0 +1,65 @@
+"""Batched frame decoding: a whole episode per call (PyAV for video, Pillow for embedded PNG).
+
+Decoding item by item reopens the video for every frame (seconds per episode); one forward
+pass over the episode's time range takes milliseconds.
+"""
+
+from __future__ import annotations
+
+import io
+
+import av
+import numpy as np
+from PIL import Image
+
+from ..errors import DataError
+
+
+def decode_video(path: str, start_s: float, length: int, fps: float, tolerance_s: float, *, episode: int | None = None) -> np.ndarray:
+    """Frames ``start_s + i/fps`` for i in 0..length-1, uint8 [length, H, W, 3]."""
+    out: list[np.ndarray | None] = [None] * length
+    end_s = start_s + (length - 1) / fps
+    try:
+        with av.open(path) as container:
+            stream = container.streams.video[0]
+            stream.thread_type = "AUTO"
+            container.seek(max(0, round(start_s / stream.time_base) - 1), backward=True, any_frame=False, stream=stream)
+            for frame in container.decode(stream):
+                if frame.pts is None:
+                    continue
+                t = float(frame.pts * stream.time_base)
+                if t > end_s + tolerance_s:
+                    break
+                i = round((t - start_s) * fps)
+                if 0 <= i < length and abs(t - (start_s + i / fps)) <= max(tolerance_s, 0.5 / fps):
+                    out[i] = frame.to_ndarray(format="rgb24")
+    except av.error.FFmpegError as e:
+        got = next((i for i, f in enumerate(out) if f is None), length)
+        raise DataError(f"video cannot be decoded: {e}", file=path, episode=episode, frame=got) from None
+    missing = [i for i, f in enumerate(out) if f is None]
+    if missing:
+        raise DataError(
+            f"{len(missing)} of {length} frames are missing from the video (first missing at t={start_s + missing[0] / fps:.3f}s)",
+            file=path, episode=episode, frame=missing[0],
+        )
+    return np.stack(out)  # type: ignore[arg-type]
+
+
+def decode_embedded_images(cells: list, *, file: str, episode: int, field: str) -> np.ndarray:
+    """Images stored in parquet as {bytes, path} structs (HF datasets' Image feature) or raw bytes."""
+    frames = []
+    for i, cell in enumerate(cells):
+        data = cell.get("bytes") if isinstance(cell, dict) else cell
+        if not data:
+            raise DataError("image bytes are empty", file=file, episode=episode, frame=i, field=field)
+        try:
+            with Image.open(io.BytesIO(data)) as im:
+                frames.append(np.asarray(im.convert("RGB")))
+        except Exception as e:
+            raise DataError(f"image cannot be decoded: {type(e).__name__}: {e}", file=file, episode=episode, frame=i, field=field) from None
+    if not frames:
+        raise DataError("episode has zero frames", file=file, episode=episode, field=field)
+    shapes = {f.shape for f in frames}
+    if len(shapes) != 1:
+        raise DataError(f"images change size within the episode: {sorted(shapes)}", file=file, episode=episode, field=field)
+    return np.stack(frames)

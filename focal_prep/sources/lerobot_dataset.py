@@ -1,0 +1,314 @@
+"""Read-only access to local LeRobot datasets: v3.0 (through lerobot), v2.1 and v2.0.
+
+``DatasetSource.episodes()`` builds the episode index (length, fps, task text, cameras and
+image sizes, a content fingerprint per episode). ``DatasetSource.frames()`` decodes one
+camera of one whole episode in a single batched pass. The dataset folder is never written.
+
+Layouts:
+- v3.0: many episodes per ``data/chunk-*/file-*.parquet`` and per video file; episode
+  metadata in ``meta/episodes/``; read with ``lerobot.datasets.LeRobotDatasetMetadata``.
+- v2.1: one parquet and one mp4 per camera per episode, ``meta/episodes.jsonl``.
+- v2.0 (openpi's LIBERO): one parquet per episode with images embedded as PNG bytes.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from ..errors import DataError
+from ..hashing import FileHashCache, sha256_bytes, sha256_json
+from . import decode
+
+SUPPORTED_VERSIONS = ("v3.0", "v2.1", "v2.0")
+# Columns that every LeRobot frame row has and that are not data features.
+INDEX_COLUMNS = ("episode_index", "frame_index", "index", "timestamp", "task_index")
+
+
+@dataclass(frozen=True)
+class CameraInfo:
+    key: str
+    height: int
+    width: int
+    storage: str  # "video" (mp4) or "image" (bytes embedded in parquet)
+
+
+@dataclass(frozen=True)
+class EpisodeInfo:
+    """One demonstration as the source stores it (picklable, so workers can receive it)."""
+
+    episode_index: int
+    length: int
+    fps: float
+    task: str
+    global_from: int  # the source's global `index` of frame 0
+    cameras: dict[str, CameraInfo]
+    fingerprint: str
+    data_file: str
+    video_files: dict[str, tuple[str, float, float]] = field(default_factory=dict)  # key -> (path, from_s, to_s)
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "episode_index": self.episode_index,
+            "length": self.length,
+            "fps": self.fps,
+            "task": self.task,
+            "global_from": self.global_from,
+            "cameras": {k: [c.height, c.width] for k, c in self.cameras.items()},
+            "fingerprint": self.fingerprint,
+        }
+
+
+def _detect_version(root: Path) -> str:
+    if not root.exists():
+        raise DataError("dataset folder does not exist", file=str(root))
+    info_path = root / "meta" / "info.json"
+    if not info_path.exists():
+        raise DataError("not a LeRobot dataset: meta/info.json is missing", file=str(info_path))
+    try:
+        info = json.loads(info_path.read_text())
+    except json.JSONDecodeError as e:
+        raise DataError(f"invalid JSON: {e}", file=str(info_path)) from None
+    version = info.get("codebase_version")
+    if version not in SUPPORTED_VERSIONS:
+        raise DataError(
+            f"unknown codebase_version {version!r}; supported: {', '.join(SUPPORTED_VERSIONS)}",
+            file=str(info_path),
+            field="codebase_version",
+        )
+    return version
+
+
+def open_source(root: str | Path, fmt: str = "auto", tolerance_s: float = 1e-3, repo_id: str = "local/dataset") -> "DatasetSource":
+    root = Path(root)
+    version = _detect_version(root)
+    if fmt != "auto" and fmt != version:
+        raise DataError(f"config says format {fmt!r} but the dataset is {version!r}", file=str(root / "meta/info.json"))
+    return DatasetSource(root, version, tolerance_s, repo_id)
+
+
+class DatasetSource:
+    """Episode index and frame access for one local LeRobot dataset."""
+
+    def __init__(self, root: Path, version: str, tolerance_s: float, repo_id: str) -> None:
+        self.root = Path(root)
+        self.version = version
+        self.tolerance_s = tolerance_s
+        self.repo_id = repo_id
+        self.info = json.loads((self.root / "meta" / "info.json").read_text())
+        self.fps = float(self.info["fps"])
+        self.features: dict[str, dict] = self.info["features"]
+        self._hash = FileHashCache()
+
+    # ------------------------------------------------------------------ metadata
+    @property
+    def camera_keys(self) -> list[str]:
+        return [k for k, f in self.features.items() if f.get("dtype") in ("video", "image")]
+
+    def camera(self, key: str) -> CameraInfo:
+        if key not in self.features:
+            raise DataError(
+                f"camera key {key!r} is not in the dataset; it has {self.camera_keys}",
+                file=str(self.root / "meta/info.json"),
+                field=key,
+            )
+        f = self.features[key]
+        if f.get("dtype") not in ("video", "image"):
+            raise DataError(f"feature {key!r} is {f.get('dtype')!r}, not an image", file=str(self.root / "meta/info.json"), field=key)
+        names = f.get("names") or ["height", "width", "channel"]
+        shape = f["shape"]
+        dims = dict(zip(names, shape))
+        h, w = int(dims.get("height", shape[0])), int(dims.get("width", shape[1]))
+        return CameraInfo(key, h, w, f["dtype"])
+
+    def identity(self) -> dict[str, Any]:
+        return {
+            "repo_id": self.repo_id,
+            "codebase_version": self.version,
+            "fps": self.fps,
+            "info_json_sha256": self._hash(self.root / "meta/info.json"),
+        }
+
+    # ------------------------------------------------------------------ episode index
+    def episodes(self) -> list[EpisodeInfo]:
+        if self.version == "v3.0":
+            return self._episodes_v3()
+        return self._episodes_v2()
+
+    def _cameras(self) -> dict[str, CameraInfo]:
+        return {k: self.camera(k) for k in self.camera_keys}
+
+    def _episodes_v2(self) -> list[EpisodeInfo]:
+        meta = self.root / "meta"
+        eps_path = meta / "episodes.jsonl"
+        tasks_path = meta / "tasks.jsonl"
+        for p in (eps_path, tasks_path):
+            if not p.exists():
+                raise DataError("missing metadata file", file=str(p))
+        chunks_size = int(self.info.get("chunks_size", 1000))
+        cams = self._cameras()
+        out: list[EpisodeInfo] = []
+        global_from = 0
+        for line_no, line in enumerate(eps_path.read_text().splitlines(), 1):
+            if not line.strip():
+                continue
+            rec = json.loads(line)
+            ep = int(rec["episode_index"])
+            length = int(rec["length"])
+            tasks = rec.get("tasks") or []
+            chunk = ep // chunks_size
+            data_file = self.root / self.info["data_path"].format(episode_chunk=chunk, episode_index=ep)
+            if not data_file.exists():
+                raise DataError("episode data file is missing", file=str(data_file), episode=ep)
+            videos = {}
+            parts = [self._hash(data_file)]
+            for key, cam in cams.items():
+                if cam.storage == "video":
+                    vp = self.root / self.info["video_path"].format(episode_chunk=chunk, video_key=key, episode_index=ep)
+                    if not vp.exists():
+                        raise DataError("episode video is missing", file=str(vp), episode=ep, field=key)
+                    videos[key] = (str(vp), 0.0, length / self.fps)
+                    parts.append(self._hash(vp))
+            out.append(
+                EpisodeInfo(
+                    episode_index=ep,
+                    length=length,
+                    fps=self.fps,
+                    task=tasks[0] if tasks else "",
+                    global_from=global_from,
+                    cameras=cams,
+                    fingerprint=sha256_json({"version": self.version, "files": parts}),
+                    data_file=str(data_file),
+                    video_files=videos,
+                )
+            )
+            global_from += length
+        return sorted(out, key=lambda e: e.episode_index)
+
+    def _episodes_v3(self) -> list[EpisodeInfo]:
+        os.environ.setdefault("HF_HUB_OFFLINE", "1")
+        from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+
+        try:
+            meta = LeRobotDatasetMetadata(self.repo_id, root=self.root)
+        except Exception as e:  # lerobot raises many kinds; say which dataset failed
+            raise DataError(f"lerobot could not read the metadata: {type(e).__name__}: {e}", file=str(self.root / "meta")) from None
+        cams = self._cameras()
+        rows = meta.episodes.to_list() if hasattr(meta.episodes, "to_list") else list(meta.episodes)
+        non_image = [c for c in self.features if self.features[c].get("dtype") not in ("video", "image")]
+        data_cache: dict[str, pa.Table] = {}
+        out = []
+        for rec in rows:
+            ep = int(rec["episode_index"])
+            data_file = self.root / meta.get_data_file_path(ep)
+            if not data_file.exists():
+                raise DataError("episode data file is missing", file=str(data_file), episode=ep)
+            key = str(data_file)
+            if key not in data_cache:
+                data_cache[key] = pq.read_table(data_file, columns=non_image)
+            tbl = data_cache[key]
+            ep_rows = tbl.filter(pa.compute.equal(tbl["episode_index"], ep)).combine_chunks()
+            parts: list[str] = [sha256_bytes(_ipc_bytes(ep_rows))]
+            videos = {}
+            for k, cam in cams.items():
+                if cam.storage == "video":
+                    vp = self.root / meta.get_video_file_path(ep, k)
+                    if not vp.exists():
+                        raise DataError("episode video is missing", file=str(vp), episode=ep, field=k)
+                    f, t = float(rec[f"videos/{k}/from_timestamp"]), float(rec[f"videos/{k}/to_timestamp"])
+                    videos[k] = (str(vp), f, t)
+                    parts.append(f"{self._hash(vp)}:{f:.6f}:{t:.6f}")
+                else:
+                    img = pq.read_table(data_file, columns=[k, "episode_index"])
+                    img = img.filter(pa.compute.equal(img["episode_index"], ep)).combine_chunks()
+                    parts.append(sha256_bytes(_ipc_bytes(img)))
+            tasks = rec.get("tasks") or []
+            out.append(
+                EpisodeInfo(
+                    episode_index=ep,
+                    length=int(rec["length"]),
+                    fps=self.fps,
+                    task=tasks[0] if tasks else "",
+                    global_from=int(rec["dataset_from_index"]),
+                    cameras=cams,
+                    fingerprint=sha256_json({"version": self.version, "parts": parts}),
+                    data_file=str(data_file),
+                    video_files=videos,
+                )
+            )
+        return sorted(out, key=lambda e: e.episode_index)
+
+    # ------------------------------------------------------------------ per-episode data
+    def table(self, ep: EpisodeInfo, columns: list[str] | None = None) -> pa.Table:
+        """The episode's rows (non-image columns unless named), sorted by frame_index, checked."""
+        if columns is None:
+            columns = [c for c in self.features if self.features[c].get("dtype") not in ("video", "image")]
+        columns = list(dict.fromkeys([*columns, "episode_index", "frame_index"]))
+        schema_names = pq.read_schema(ep.data_file).names
+        missing = [c for c in columns if c not in schema_names]
+        if missing:
+            raise DataError(f"columns {missing} are missing", file=ep.data_file, episode=ep.episode_index)
+        tbl = pq.read_table(ep.data_file, columns=columns)
+        tbl = tbl.filter(pa.compute.equal(tbl["episode_index"], ep.episode_index))
+        tbl = tbl.sort_by("frame_index")
+        return tbl
+
+    def check_rows(self, ep: EpisodeInfo) -> None:
+        """Frame indices are 0..T-1 and timestamps agree with fps."""
+        if ep.length == 0:
+            raise DataError("episode has zero frames", file=ep.data_file, episode=ep.episode_index)
+        tbl = self.table(ep, ["frame_index", "timestamp"])
+        fi = tbl["frame_index"].to_numpy()
+        if len(fi) != ep.length:
+            raise DataError(f"metadata says {ep.length} frames but the data has {len(fi)}", file=ep.data_file, episode=ep.episode_index)
+        bad = np.nonzero(fi != np.arange(len(fi)))[0]
+        if bad.size:
+            raise DataError(f"frame_index is not 0..{len(fi) - 1} (found {int(fi[bad[0]])})", file=ep.data_file, episode=ep.episode_index, frame=int(bad[0]))
+        ts = tbl["timestamp"].to_numpy().astype(np.float64).reshape(-1)
+        err = np.abs(ts - fi / ep.fps)
+        bad = np.nonzero(err > self.tolerance_s)[0]
+        if bad.size:
+            f = int(bad[0])
+            raise DataError(
+                f"timestamp {ts[f]:.6f}s disagrees with fps {ep.fps} (expected {f / ep.fps:.6f}s, tolerance {self.tolerance_s}s)",
+                file=ep.data_file, episode=ep.episode_index, frame=f, field="timestamp",
+            )
+
+    def column(self, ep: EpisodeInfo, key: str) -> np.ndarray:
+        tbl = self.table(ep, [key])
+        col = tbl[key]
+        try:
+            return np.stack([np.asarray(v, dtype=np.float64) for v in col.to_pylist()])
+        except Exception as e:
+            raise DataError(f"cannot read column as numbers: {e}", file=ep.data_file, episode=ep.episode_index, field=key) from None
+
+    def frames(self, ep: EpisodeInfo, key: str) -> np.ndarray:
+        """All frames of one camera of one episode, uint8 [T, H, W, 3], in one batched decode."""
+        cam = ep.cameras.get(key) or self.camera(key)
+        if cam.storage == "video":
+            path, t0, _ = ep.video_files[key]
+            arr = decode.decode_video(path, t0, ep.length, ep.fps, self.tolerance_s, episode=ep.episode_index)
+        else:
+            tbl = self.table(ep, [key])
+            arr = decode.decode_embedded_images(tbl[key].to_pylist(), file=ep.data_file, episode=ep.episode_index, field=key)
+        if arr.shape[1:3] != (cam.height, cam.width):
+            raise DataError(
+                f"frames are {arr.shape[2]}x{arr.shape[1]} but info.json says {cam.width}x{cam.height}",
+                file=ep.video_files.get(key, (ep.data_file,))[0], episode=ep.episode_index, field=key,
+            )
+        return arr
+
+
+def _ipc_bytes(tbl: pa.Table) -> bytes:
+    sink = io.BytesIO()
+    with pa.ipc.new_stream(sink, tbl.schema) as w:
+        w.write_table(tbl)
+    return sink.getvalue()

@@ -1,0 +1,39 @@
+"""annotate: the ordered subtasks of one episode, with start/end frames, entities and provenance.
+
+Without an ``annotate`` config the episode is one subtask (the task text) with no entities:
+only the ``full`` scope can then be valid, and the release says so.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from ..annotators import AnnotationRecord, make_annotator
+from ..annotators.base import Subtask
+from ..atomic import write_json_atomic
+from ..config import RunConfig
+from ..engine import Stage, UnitContext
+from .common import ANNOTATION_FILE, task_manifest_hash, task_spec_for
+
+
+class AnnotateStage(Stage):
+    name = "annotate"
+    version = "1"
+
+    def params(self, config: RunConfig) -> dict[str, Any]:
+        p = config.stages.annotate
+        if p is None:
+            return {"annotator": {"kind": "none"}}
+        return {"annotator": make_annotator(p, config).identity(), "tasks_sha256": task_manifest_hash(config), "review_state": p.review_state}
+
+    def run(self, ctx: UnitContext) -> dict[str, Any]:
+        ep, cfg = ctx.episode, ctx.config
+        assert ep is not None
+        p = cfg.stages.annotate
+        if p is None:
+            rec = AnnotationRecord(ep.episode_index, ep.task, ep.length, [Subtask(0, ep.task, 0, ep.length - 1, [])], {"kind": "none", "model": None, "prompt_version": None})
+        else:
+            rec = make_annotator(p, cfg).annotate(ctx.source, ep, task_spec_for(cfg, ep))
+            rec.review_state = p.review_state
+        write_json_atomic(ctx.out_dir / ANNOTATION_FILE, rec.to_json())
+        return {"starts": rec.starts, "repairs": len(rec.repairs)}

@@ -1,0 +1,41 @@
+"""ingest: check one episode of the source and record its index entry.
+
+Rows must be frames 0..T-1 with timestamps that agree with fps; every configured camera must
+exist and (with ``decode_check``) decode to the declared size. Writes ``episode.json``.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from ..atomic import write_json_atomic
+from ..config import RunConfig
+from ..engine import Stage, UnitContext
+
+
+class IngestStage(Stage):
+    name = "ingest"
+    version = "1"
+
+    def params(self, config: RunConfig) -> dict[str, Any]:
+        views = list(dict.fromkeys([*config.views.geometry, config.views.motion]))
+        return {
+            "views": views,
+            "decode_check": config.stages.ingest.decode_check,
+            "timestamp_tolerance_s": config.dataset.timestamp_tolerance_s,
+        }
+
+    def run(self, ctx: UnitContext) -> dict[str, Any]:
+        ep, src = ctx.episode, ctx.source
+        assert ep is not None
+        src.check_rows(ep)
+        decoded, t0 = 0, time.perf_counter()
+        for view in ctx.params["views"]:
+            src.camera(view)  # raises naming the key when the dataset lacks it
+            if ctx.params["decode_check"]:
+                decoded += len(src.frames(ep, view))
+        seconds = time.perf_counter() - t0
+        rec = ep.summary() | {"split": ctx.config.split.split_of(ep.episode_index), "views": ctx.params["views"]}
+        write_json_atomic(ctx.out_dir / "episode.json", rec)
+        return {"frames": ep.length, "decoded_frames": decoded, "decode_fps": round(decoded / seconds, 1) if seconds > 0 else None}

@@ -1,0 +1,130 @@
+"""CPU reference teachers: the real grids, dimensions and preprocessing, simple features.
+
+They are *not* VGGT or Track4World. They exist so that the whole pipeline, its coverage
+math and its release format run and are tested end to end on a laptop, with features that
+respond to what the mask selects (appearance for geometry, optical flow for motion).
+Deterministic: fixed seeded projections, single-threaded OpenCV flow.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import cv2
+import numpy as np
+
+from ..hashing import sha256_bytes
+from ..math.coverage import GridMap
+from .preprocess import Track4WorldPreprocess, VGGTPreprocess
+
+
+def _projection(n_in: int, n_out: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return (rng.standard_normal((n_in, n_out)) / np.sqrt(n_in)).astype(np.float32), rng.standard_normal(n_out).astype(np.float32) * 0.1
+
+
+class PatchStatsGeometryTeacher:
+    """Per 14-px patch of VGGT's input image: 2x2 sub-block mean colour, colour std, gradient
+    energy and patch position, plus view 0's mean colour (views are processed jointly and
+    view 0 is the reference, as in VGGT); a fixed random projection to 2048-d, then tanh."""
+
+    dim = 2048
+    n_stats = 12 + 3 + 1 + 2 + 3
+
+    def __init__(self, mode: str = "crop", seed: int = 0) -> None:
+        self.pre = VGGTPreprocess(mode=mode)
+        self.seed = seed
+        self.W, self.b = _projection(self.n_stats, self.dim, seed)
+
+    def grid_map(self, height: int, width: int) -> GridMap:
+        return self.pre.grid_map(height, width)
+
+    def _stats(self, img: np.ndarray) -> np.ndarray:
+        p = self.pre.patch
+        h, w = img.shape[:2]
+        rows, cols = h // p, w // p
+        blocks = img.reshape(rows, 2, p // 2, cols, 2, p // 2, 3).mean(axis=(2, 5))  # [r,2,c,2,3]
+        sub = blocks.transpose(0, 2, 1, 3, 4).reshape(rows, cols, 12)
+        pt = img.reshape(rows, p, cols, p, 3)
+        std = pt.std(axis=(1, 3))
+        gray = img.mean(axis=2)
+        gy, gx = np.gradient(gray)
+        grad = np.sqrt(gx**2 + gy**2).reshape(rows, p, cols, p).mean(axis=(1, 3))[..., None] * 4
+        rr, cc = np.meshgrid((np.arange(rows) + 0.5) / rows, (np.arange(cols) + 0.5) / cols, indexing="ij")
+        return np.concatenate([sub, std, grad, rr[..., None], cc[..., None]], axis=-1).reshape(rows * cols, -1)
+
+    def features(self, frames: np.ndarray) -> np.ndarray:
+        B, V = frames.shape[:2]
+        out: np.ndarray | None = None
+        for b in range(B):
+            imgs = [self.pre.apply(frames[b, v]) for v in range(V)]
+            ref = imgs[0].reshape(-1, 3).mean(axis=0)
+            for v, img in enumerate(imgs):
+                s = self._stats(img)
+                s = np.concatenate([s, np.broadcast_to(ref, (s.shape[0], 3))], axis=1).astype(np.float32)
+                if out is None:
+                    out = np.empty((B, V, s.shape[0], self.dim), np.float32)
+                np.matmul(s, self.W, out=out[b, v])
+                out[b, v] += self.b
+                np.tanh(out[b, v], out=out[b, v])
+        assert out is not None
+        return out
+
+    def identity(self) -> dict[str, Any]:
+        return {
+            "model": "focal-prep/patch-stats-reference (not VGGT)",
+            "checkpoint_sha256": sha256_bytes(self.W.tobytes() + self.b.tobytes()),
+            "preprocessing": self.pre.describe(),
+            "layer": "patch statistics -> seeded projection -> tanh",
+            "dim": self.dim,
+            "seed": self.seed,
+        }
+
+
+class DISFlowMotionTeacher:
+    """Per patch of Track4World's 45x45 grid: dense DIS optical flow from the anchor to each
+    future frame (in 630-px input units), anchor colour and position; a fixed random
+    projection to 256-d, then tanh. The anchor is time index 0 of the clip."""
+
+    dim = 256
+
+    def __init__(self, flow_size: int = 630, seed: int = 0) -> None:
+        self.pre = Track4WorldPreprocess()
+        self.flow_size = flow_size
+        self.seed = seed
+        self._W: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def grid_map(self, height: int, width: int) -> GridMap:
+        return self.pre.grid_map(height, width)
+
+    def _proj(self, n_in: int) -> tuple[np.ndarray, np.ndarray]:
+        if n_in not in self._W:
+            self._W[n_in] = _projection(n_in, self.dim, self.seed + n_in)
+        return self._W[n_in]
+
+    def features(self, clip: np.ndarray) -> np.ndarray:
+        cv2.setNumThreads(1)  # bit-identical results regardless of the machine's core count
+        n = self.pre.internal // self.pre.patch
+        frames = [self.pre.apply(f) for f in clip]
+        small = [cv2.cvtColor(cv2.resize(f, (self.flow_size, self.flow_size), interpolation=cv2.INTER_AREA), cv2.COLOR_RGB2GRAY) for f in frames]
+        dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_FAST)
+        scale = self.pre.internal / self.flow_size
+        parts = []
+        for fut in small[1:]:
+            flow = dis.calc(small[0], fut, None) * scale
+            parts.append(cv2.resize(flow, (n, n), interpolation=cv2.INTER_AREA) / 8.0)
+        color = cv2.resize(frames[0], (n, n), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
+        rr, cc = np.meshgrid((np.arange(n) + 0.5) / n, (np.arange(n) + 0.5) / n, indexing="ij")
+        feats = np.concatenate([*parts, color, rr[..., None], cc[..., None]], axis=-1).reshape(n * n, -1).astype(np.float32)
+        W, b = self._proj(feats.shape[1])
+        return np.tanh(feats @ W + b).astype(np.float32)
+
+    def identity(self) -> dict[str, Any]:
+        return {
+            "model": "focal-prep/dis-flow-reference (not Track4World)",
+            "checkpoint_sha256": sha256_bytes(f"dis-flow-reference:{self.seed}".encode()),
+            "preprocessing": {**self.pre.describe(), "flow_size": self.flow_size},
+            "layer": "DIS optical flow anchor->future per patch -> seeded projection -> tanh; time index 0",
+            "dim": self.dim,
+            "seed": self.seed,
+        }

@@ -1,0 +1,6 @@
+name: release
+impl: focal_prep.stages.release:ReleaseStage
+unit: dataset
+needs: [ingest, annotate, masks, geometry, motion, stats]
+resources: {cpus: 1, gpus: 0, memory_gb: 4}
+description: The immutable versioned release directory (manifest, row table, statistics, target shards).

@@ -163,7 +163,10 @@ def build_plan(
             else:
                 upstream = {n: {str(u.episode): u.fingerprint for u in plan.units[n]} if plan.spec(n).unit == "episode" else plan.units[n][0].fingerprint for n in spec.needs}
                 inputs = {**base, "upstream": upstream, "episode": None}
-                units.append(_plan_unit(plan, spec, None, inputs, force and name in requested))
+                u = _plan_unit(plan, spec, None, inputs, force and name in requested)
+                if u.status == "cached" and (why := st.external_output_missing(config, u.fingerprint)):
+                    u.status, u.reason = "run", why
+                units.append(u)
         plan.units[name] = units
     _propagate(plan)
     return plan

@@ -105,7 +105,7 @@ def run_plan(plan: Plan, executor: Executor | None = None, progress: bool = True
                 upstream={n: done_dirs[n][u.episode] for n in spec.needs if plan.spec(n).unit == "episode" and u.episode is not None}
                 | {n: done_dirs[n][None] for n in spec.needs if plan.spec(n).unit == "dataset"},
                 upstream_all={n: {e: d for e, d in done_dirs[n].items() if e is not None} for n in spec.needs if plan.spec(n).unit == "episode"} if u.episode is None else {},
-                upstream_fingerprints={n: fps[n] for n in spec.needs},
+                upstream_fingerprints={n: fps[n][None] if plan.spec(n).unit == "dataset" else {str(k): v for k, v in fps[n].items()} for n in spec.needs},
                 excluded=dict(report.excluded),
             )
             tasks.append(UnitTask(spec, u.unit, u.fingerprint, u.inputs, final, ctx, plan.config.on_bad_episode == "exclude"))

@@ -142,6 +142,11 @@ class Stage:
         """Extra per-episode inputs to fingerprint (e.g. the hash of a sidecar file)."""
         return {}
 
+    def external_output_missing(self, config: "RunConfig", fingerprint: str) -> str | None:
+        """For stages that also write outside the cache (a release): why the cached unit's
+        external output is gone, or None when it is in place."""
+        return None
+
     def run(self, ctx: UnitContext) -> dict[str, Any]:
         """Compute one unit into ``ctx.out_dir``; return a small JSON summary for the record."""
         raise NotImplementedError

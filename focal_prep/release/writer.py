@@ -132,8 +132,10 @@ def write_release(final_dir: Path, fingerprint: str, episodes: list[dict[str, An
             "shards": shards,
         }
         from .schema import validate_manifest
+        from .verify import DIGEST_FIELD, manifest_digest
 
         validate_manifest(manifest, where="the manifest being written")
+        manifest[DIGEST_FIELD] = manifest_digest(manifest)
         write_bytes_atomic(tmp / MANIFEST, dumps_json(manifest))
         for p in tmp.rglob("*"):
             os.chmod(p, 0o444 if p.is_file() else 0o755)

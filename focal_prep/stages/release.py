@@ -28,12 +28,27 @@ class ReleaseStage(Stage):
             return {"release": None}
         return {"release": p.model_dump(mode="json"), "split": config.split.model_dump(mode="json")}
 
+    def release_dir(self, config: RunConfig):
+        p = config.stages.release
+        return None if p is None else config.path(config.output_root) / "releases" / p.name / p.version
+
+    def external_output_missing(self, config: RunConfig, fingerprint: str) -> str | None:
+        d = self.release_dir(config)
+        if d is None:
+            return None
+        m = d / "manifest.json"
+        if not m.exists():
+            return f"release folder {d} is missing"
+        if json.loads(m.read_text()).get("release_fingerprint") != fingerprint:
+            return f"release folder {d} holds another release"
+        return None
+
     def run(self, ctx: UnitContext) -> dict[str, Any]:
         cfg = ctx.config
         p = cfg.stages.release
         if p is None:
             raise ConfigError(f"{cfg.source_path}: stages.release: no release configured (name and version)")
-        final = cfg.path(cfg.output_root) / "releases" / p.name / p.version
+        final = self.release_dir(cfg)
         episodes, ep_meta = [], []
         for e in sorted(ctx.episodes, key=lambda e: e.episode_index):
             ex = e.episode_index in ctx.excluded

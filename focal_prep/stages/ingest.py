@@ -6,7 +6,6 @@ exist and (with ``decode_check``) decode to the declared size. Writes ``episode.
 
 from __future__ import annotations
 
-import time
 from typing import Any
 
 from ..atomic import write_json_atomic
@@ -30,12 +29,11 @@ class IngestStage(Stage):
         ep, src = ctx.episode, ctx.source
         assert ep is not None
         src.check_rows(ep)
-        decoded, t0 = 0, time.perf_counter()
+        decoded = 0
         for view in ctx.params["views"]:
             src.camera(view)  # raises naming the key when the dataset lacks it
             if ctx.params["decode_check"]:
                 decoded += len(src.frames(ep, view))
-        seconds = time.perf_counter() - t0
         rec = ep.summary() | {"split": ctx.config.split.split_of(ep.episode_index), "views": ctx.params["views"]}
         write_json_atomic(ctx.out_dir / "episode.json", rec)
-        return {"frames": ep.length, "decoded_frames": decoded, "decode_fps": round(decoded / seconds, 1) if seconds > 0 else None}
+        return {"frames": ep.length, "decoded_frames": decoded}  # records hold no timings: same inputs, same bytes

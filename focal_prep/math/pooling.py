@@ -8,10 +8,16 @@ import numpy as np
 
 
 def weighted_sums(features: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """features [..., P, D], weights [..., P] -> (numerator [..., D] float64, mass [...] float64)."""
-    f = np.asarray(features, dtype=np.float64)  # no copy when the caller already passes float64
-    w = np.asarray(weights, dtype=np.float64)
-    return np.einsum("...p,...pd->...d", w, f), w.sum(axis=-1)
+    """features [..., P, D], weights [..., P] -> (numerator [..., D], mass [...]) in float64.
+
+    The weighted sum runs as a matrix product in the features' own precision (float32 for
+    teachers: no 2x copy of a dense feature map; relative error ~1e-6 over ~2000 patches),
+    and the result is promoted to float64; the mass is summed in float64."""
+    f = np.asarray(features)
+    w64 = np.asarray(weights, dtype=np.float64)
+    dt = np.float64 if f.dtype == np.float64 else np.float32
+    num = np.matmul(w64.astype(dt)[..., None, :], f.astype(dt, copy=False))[..., 0, :]
+    return num.astype(np.float64), w64.sum(axis=-1)
 
 
 def pool_view(features: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -69,6 +69,8 @@ def relevance_masks(ann: AnnotationRecord, masks: EpisodeMasks, view: str) -> di
 
 
 def check_finite(arr: np.ndarray, what: str, episode: int, frames: list[int] | np.ndarray) -> None:
+    if np.isfinite(arr.sum()):  # one pass: a NaN or Inf anywhere makes the sum non-finite
+        return
     bad = ~np.isfinite(arr)
     if bad.any():
         first = int(np.nonzero(bad.reshape(bad.shape[0], -1).any(axis=1))[0][0])

@@ -63,9 +63,8 @@ class GeometryStage(Stage):
             batch = np.stack([np.stack([frames[v][t] for v in range(V)]) for t in idx])
             feats = teacher.features(batch)  # [B,V,P,D]
             check_finite(feats, "geometry teacher features", ep.episode_index, idx)
-            feats64 = feats.astype(np.float64)  # once per batch, shared by the three scopes
-            for s in SCOPES:
-                r = geometry_target(feats64, cover[s][idx])
+            for s in SCOPES:  # all scopes from the same forward pass
+                r = geometry_target(feats, cover[s][idx])
                 for k in out[s]:
                     out[s][k].append(r[k])
             for j, t in enumerate(idx):

@@ -43,15 +43,18 @@ class PatchStatsGeometryTeacher:
         p = self.pre.patch
         h, w = img.shape[:2]
         rows, cols = h // p, w // p
-        blocks = img.reshape(rows, 2, p // 2, cols, 2, p // 2, 3).mean(axis=(2, 5))  # [r,2,c,2,3]
-        sub = blocks.transpose(0, 2, 1, 3, 4).reshape(rows, cols, 12)
-        pt = img.reshape(rows, p, cols, p, 3)
-        std = pt.std(axis=(1, 3))
+        area = cv2.INTER_AREA  # exact block means: the image is a whole number of patches
+        sub = cv2.resize(img, (2 * cols, 2 * rows), interpolation=area)  # 7x7 sub-blocks
+        sub = sub.reshape(rows, 2, cols, 2, 3).transpose(0, 2, 1, 3, 4).reshape(rows, cols, 12)
+        mean = cv2.resize(img, (cols, rows), interpolation=area)
+        sq = cv2.resize(img * img, (cols, rows), interpolation=area)
+        std = np.sqrt(np.maximum(sq - mean * mean, 0.0))
         gray = img.mean(axis=2)
-        gy, gx = np.gradient(gray)
-        grad = np.sqrt(gx**2 + gy**2).reshape(rows, p, cols, p).mean(axis=(1, 3))[..., None] * 4
+        gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3) / 8.0
+        gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+        grad = cv2.resize(np.sqrt(gx * gx + gy * gy), (cols, rows), interpolation=area)[..., None] * 4
         rr, cc = np.meshgrid((np.arange(rows) + 0.5) / rows, (np.arange(cols) + 0.5) / cols, indexing="ij")
-        return np.concatenate([sub, std, grad, rr[..., None], cc[..., None]], axis=-1).reshape(rows * cols, -1)
+        return np.concatenate([sub, std, grad, rr[..., None], cc[..., None]], axis=-1, dtype=np.float32).reshape(rows * cols, -1)
 
     def features(self, frames: np.ndarray) -> np.ndarray:
         B, V = frames.shape[:2]

@@ -112,7 +112,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     from .demo.synthetic import make_synthetic_demo
 
-    out = make_synthetic_demo(Path(args.out), episodes_per_task=args.episodes_per_task, size=args.size, seed=args.seed)
+    out = make_synthetic_demo(Path(args.out), episodes_per_task=args.episodes_per_task, size=args.size, seed=args.seed, write_config=not args.data_only)
     print(f"wrote {out}")
     return 0
 
@@ -167,6 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--episodes-per-task", type=int, default=2)
     d.add_argument("--size", type=int, default=128)
     d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--data-only", action="store_true", help="no run.yaml/tasks.yaml (the shipped instance keeps them in manifests/demo)")
     d.set_defaults(func=cmd_demo)
     return p
 

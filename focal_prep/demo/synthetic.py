@@ -197,7 +197,9 @@ def generate(episodes_per_task: int, seed: int) -> list[tuple[str, list[Scene], 
 
 
 def make_synthetic_demo(out: Path, episodes_per_task: int = 2, size: int = 128, seed: int = 0, write_config: bool = True) -> Path:
-    """Write dataset/, sidecar/, ground_truth.json, tasks.yaml and run.yaml under ``out``."""
+    """Write dataset/, sidecar/, ground_truth.json (and, with ``write_config``, tasks.yaml and
+    run.yaml) under ``out``. The shipped instance (demo/synthetic) is written without the
+    configs: its run config and task manifest live in manifests/demo/."""
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -233,8 +235,8 @@ def make_synthetic_demo(out: Path, episodes_per_task: int = 2, size: int = 128, 
         "generator": {"name": "focal_prep.demo.synthetic", "seed": seed, "episodes_per_task": episodes_per_task, "size": size},
     })
     write_json_atomic(out / "ground_truth.json", {"format": "focal-prep/manual-annotations@1", "episodes": gt})
-    (out / "tasks.yaml").write_text(yaml.safe_dump(task_manifest(), sort_keys=False))
     if write_config:
+        (out / "tasks.yaml").write_text(yaml.safe_dump(task_manifest(), sort_keys=False))
         (out / "run.yaml").write_text(yaml.safe_dump(run_config(), sort_keys=False))
     return out
 

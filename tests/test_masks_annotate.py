@@ -115,9 +115,9 @@ def test_manual_annotator_reads_ground_truth(demo_src):
 
 def test_gripper_events_on_a_signal():
     sig = np.r_[np.full(10, 0.04), np.linspace(0.04, 0, 4)[1:], np.zeros(10), np.linspace(0, 0.04, 4)[1:], np.full(5, 0.04)]
-    ev = gripper_events(sig, smooth=1)
-    assert [k for _, k in ev] == ["close", "open"]
-    assert ev[0][0] == 10 and ev[1][0] == 23
+    ev = gripper_events(sig, smooth=1, min_gap=1)
+    assert [k for *_, k in ev] == ["close", "open"]
+    assert ev[0][:2] == (9, 13) and ev[1][:2] == (22, 26)  # ramps at frames 10-12 and 23-25
 
 
 def test_gripper_events_boundary_error_against_ground_truth(demo_src):
@@ -134,4 +134,4 @@ def test_gripper_events_boundary_error_against_ground_truth(demo_src):
         rec = ann.annotate(src, ep, man.for_task(ep.task))
         truth = [r["start"] for r in gt[str(ep.episode_index)]]
         errors += [abs(a - b) for a, b in zip(rec.starts[1:], truth[1:])]
-    assert errors and max(errors) <= 4
+    assert errors and max(errors) <= 2

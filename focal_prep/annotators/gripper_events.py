@@ -1,8 +1,10 @@
 """``gripper-events``: a model-free heuristic that aligns the manual descriptions to gripper
-close/open transitions (pick ends when the gripper closes, place ends when it opens, ...).
+close/open transitions (pick ends when the gripper has closed, place ends when it has
+opened, ...).
 
-The gripper signal is the mean of the configured state dimensions (finger positions). Its
-smoothed velocity changes sign at events; the first n-1 events become the n-1 boundaries.
+The gripper signal is the mean of the configured state dimensions (finger positions). The
+ends of its first n-1 transitions (smoothed velocity above 2% of its range) become the n-1
+boundaries.
 When there are fewer events than boundaries, the remaining boundaries are spread evenly over
 the last segment and the repair is recorded.
 """
@@ -19,29 +21,29 @@ from ..sources import DatasetSource, EpisodeInfo
 from .base import AnnotationRecord, build_subtasks, validate_record
 
 
-def gripper_events(signal: np.ndarray, closing: str = "decreasing", smooth: int = 3, min_gap: int = 3) -> list[tuple[int, str]]:
-    """(frame, "close"|"open") where the gripper starts to close or open."""
+def gripper_events(signal: np.ndarray, closing: str = "decreasing", smooth: int = 3, min_gap: int = 3) -> list[tuple[int, int, str]]:
+    """(first frame, frame after the motion settles, "close"|"open") of each gripper transition.
+
+    The signal is smoothed with a centred box filter; a transition is a run of frames whose
+    velocity exceeds 2% of the signal's range in one direction. Runs of the same kind closer
+    than ``min_gap`` frames are merged (a jittery close is one event)."""
     g = np.asarray(signal, dtype=np.float64)
     if smooth > 1 and len(g) >= smooth:
         g = np.convolve(np.pad(g, (smooth // 2, smooth - 1 - smooth // 2), mode="edge"), np.ones(smooth) / smooth, mode="valid")
     v = np.diff(g)
     span = float(np.ptp(g)) if len(g) else 0.0
-    eps = max(1e-6, 0.02 * span)
+    eps = max(1e-9, 0.02 * span)
     sign = np.where(v > eps, 1, np.where(v < -eps, -1, 0))
-    events: list[tuple[int, str]] = []
-    state = 0
-    for t, s in enumerate(sign):
-        if s != 0 and s != state:
-            kind = "close" if (s < 0) == (closing == "decreasing") else "open"
-            if not events or t + 1 - events[-1][0] >= min_gap or events[-1][1] != kind:
-                events.append((t + 1, kind))
-            state = s
-    # drop repeats of the same kind (a jittery close is one event)
-    out: list[tuple[int, str]] = []
-    for e in events:
-        if not out or out[-1][1] != e[1]:
-            out.append(e)
-    return out
+    runs: list[list] = []
+    for t, sg in enumerate(sign):
+        if sg == 0:
+            continue
+        kind = "close" if (sg < 0) == (closing == "decreasing") else "open"
+        if runs and runs[-1][2] == kind and t - runs[-1][1] <= min_gap:
+            runs[-1][1] = t + 2
+        else:
+            runs.append([t, t + 2, kind])  # t+1 is the last moving frame; t+2 the first settled one
+    return [(a, b, k) for a, b, k in runs]
 
 
 class GripperEventsAnnotator:
@@ -59,7 +61,8 @@ class GripperEventsAnnotator:
         except IndexError:
             raise DataError(f"gripper_dims {self.p.gripper_dims} are out of range for a state of {state.shape[1]} dims", episode=ep, field=self.p.state_key) from None
         events = gripper_events(signal, self.p.closing, self.p.smooth_frames, self.p.min_gap_frames)
-        bounds = [t for t, _ in events if 0 < t < T][: n - 1]
+        # a subtask ends when its gripper motion completes (grasped, released)
+        bounds = [end for _, end, _ in events if 0 < end < T][: n - 1]
         repairs = []
         if len(bounds) < n - 1:
             last = bounds[-1] if bounds else 0

@@ -110,3 +110,17 @@ def test_empty_train_split_is_an_error(demo_copy):
     report = run_plan(build_plan(cfg, until="stats"), progress=False)
     assert [f.stage for f in report.failures] == ["stats"]
     assert "the train split is empty" in report.failures[0].message
+
+
+def test_audit_recomputes_rows_from_the_teacher(demo_release, monkeypatch):
+    from focal_prep.release.audit import audit_release
+    from focal_prep.teachers.reference import DISFlowMotionTeacher
+
+    cfg_path, rel = demo_release
+    rep = audit_release(rel, cfg_path)
+    assert rep["ok"], rep["text"]
+    assert [(r["branch"], r["episode"], r["frame"]) for r in rep["rows"]] == [("geometry", 0, 5), ("geometry", 1, 0), ("motion", 0, 5)]
+    real = DISFlowMotionTeacher.features
+    monkeypatch.setattr(DISFlowMotionTeacher, "features", lambda self, clip: real(self, clip) * 1.001)  # a drifted teacher
+    rep = audit_release(rel, cfg_path)
+    assert not rep["ok"] and "[FAIL] motion episode 0 frame 5" in rep["text"]

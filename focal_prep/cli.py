@@ -109,6 +109,25 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     return inspect_command(args)
 
 
+def cmd_convert(args: argparse.Namespace) -> int:
+    from .config import load_mcap_config
+    from .convert.mcap import convert_mcap
+
+    cfg = load_mcap_config(args.config)
+    res = convert_mcap(cfg)
+    for r in res["recordings"]:
+        if r["status"] == "ok":
+            a = r["report"]["alignment"]
+            extra = f", truncated: {r['report']['truncated']}" if r["report"].get("truncated") else ""
+            print(f"  {r['file']}: {a['kept']} frames ({a['dropped']} dropped, {a['duplicated']} duplicated, "
+                  f"{r['report']['out_of_order_messages']} messages out of log-time order{extra})")
+        else:
+            print(f"  FLAGGED {r['file']}: {r['reason']}")
+    state = "written" if res["written"] else "unchanged"
+    print(f"{cfg.path(cfg.output)}: {res['episodes']} episodes ({state}; {res['converted']} recordings converted, {res['reused']} reused)")
+    return 0 if all(r["status"] == "ok" for r in res["recordings"]) else 1
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from .demo.synthetic import make_synthetic_demo
 
@@ -161,6 +180,11 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--spawn", action="store_true", help="open a local viewer")
     g.add_argument("--serve", action="store_true", help="serve to a web viewer")
     i.set_defaults(func=cmd_inspect)
+
+    c = sub.add_parser("convert", help="convert recordings to a LeRobot v3.0 dataset")
+    c.add_argument("kind", choices=["mcap"], help="recording format")
+    c.add_argument("config", help="conversion config YAML (README: Real-world recordings)")
+    c.set_defaults(func=cmd_convert)
 
     d = sub.add_parser("demo", help="write the small synthetic dataset used by tests (not a simulator)")
     d.add_argument("out")

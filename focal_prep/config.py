@@ -225,6 +225,69 @@ class TaskManifest(Strict):
         return None
 
 
+# ----------------------------------------------------------------------------- MCAP conversion
+
+
+class CameraTopic(Strict):
+    topic: str = Field(description="sensor_msgs/CompressedImage or Image, or foxglove.CompressedImage or RawImage")
+    info_topic: str | None = Field(None, description="sensor_msgs/CameraInfo or foxglove.CameraCalibration")
+
+
+class JointsSignal(Strict):
+    topic: str = Field(description="sensor_msgs/JointState")
+    joints: list[str] = Field(min_length=1, description="joint names, in the order they form the vector")
+    field: Literal["position", "velocity", "effort"] = "position"
+
+
+class ActionsSource(Strict):
+    source: Literal["next_state", "topic"] = Field(
+        "next_state", description="next_state: action[t] = state[t+1] (the last frame repeats its own state)"
+    )
+    topic: JointsSignal | None = None
+
+    @model_validator(mode="after")
+    def _topic(self) -> "ActionsSource":
+        if self.source == "topic" and self.topic is None:
+            raise ValueError("source 'topic' needs `topic: {topic: ..., joints: [...]}`")
+        return self
+
+
+class McapConvertConfig(Strict):
+    """``focal-prep convert mcap CONFIG``: ROS 2 / Foxglove MCAP recordings -> LeRobot v3.0."""
+
+    recordings: Path = Field(description="An .mcap file (one episode) or a folder of them.")
+    output: Path = Field(description="LeRobot v3.0 dataset folder to write (rewritten when recordings change).")
+    repo_id: str = "local/mcap"
+    fps: float = Field(10, gt=0)
+    task: str | dict[str, str] = Field(description="Task text, or recording file stem -> task text.")
+    cameras: dict[str, CameraTopic] = Field(min_length=1, description="view key -> topics (the first is the time reference)")
+    state: JointsSignal
+    gripper: JointsSignal | None = Field(None, description="appended to the state; held from the last value (discrete)")
+    actions: ActionsSource = ActionsSource()
+    clock: Literal["header", "log"] = Field("header", description="header stamp (log time where a stamp is zero) or log time")
+    reference: str | None = Field(None, description="camera whose frames define the grid (default: the first)")
+    max_staleness_s: float = Field(0.05, gt=0, description="a grid frame whose nearest sample is farther is dropped")
+    max_gap_s: float = Field(1.0, gt=0, description="a jump of the reference clock beyond this (or backwards) flags the recording")
+    max_dropped_fraction: float = Field(0.2, ge=0, le=1, description="more dropped frames than this flags the recording")
+    vcodec: str = Field("libsvtav1", description="video codec of the written dataset (lerobot's RGBEncoderConfig.vcodec, e.g. h264)")
+    source_path: Path | None = Field(None, exclude=True)
+
+    def path(self, p: Path) -> Path:
+        if p.is_absolute() or self.source_path is None:
+            return p
+        return (self.source_path.parent / p).resolve()
+
+
+def load_mcap_config(path: str | Path) -> McapConvertConfig:
+    path = Path(path).resolve()
+    raw = _read_yaml(path)
+    try:
+        cfg = McapConvertConfig.model_validate(raw)
+    except ValidationError as e:
+        raise ConfigError(_format_validation(path, e)) from None
+    return cfg.model_copy(update={"source_path": path})
+
+
 # ----------------------------------------------------------------------------- loading
 
 

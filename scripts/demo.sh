@@ -4,5 +4,5 @@ source "$(dirname "$0")/env.sh"
 .venv/bin/focal-prep run manifests/demo/synthetic.yaml
 .venv/bin/focal-prep verify out/demo/releases/synthetic-demo/1 --config manifests/demo/synthetic.yaml
 if .venv/bin/focal-prep inspect --help >/dev/null 2>&1; then
-  .venv/bin/focal-prep inspect out/demo/releases/synthetic-demo/1 --config manifests/demo/synthetic.yaml --episode 0 --save out/demo/episode_0.rrd && echo "Rerun recording: out/demo/episode_0.rrd (open with: rerun out/demo/episode_0.rrd)"
+  .venv/bin/focal-prep inspect out/demo/releases/synthetic-demo/1 --config manifests/demo/synthetic.yaml --episode 0 --save out/demo/episode_0.rrd
 fi

@@ -1,0 +1,70 @@
+"""Decode ROS 2 and Foxglove protobuf messages into plain values (pure, no file access)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+
+
+@dataclass
+class Sample:
+    log_time: float  # seconds
+    stamp: float | None  # header / message timestamp in seconds, None when absent or zero
+    value: Any
+
+
+def header_stamp(msg: Any) -> float | None:
+    """ROS 2 ``header.stamp`` (sec, nanosec) or Foxglove ``timestamp`` (seconds, nanos)."""
+    h = getattr(msg, "header", None)
+    if h is not None and hasattr(h, "stamp"):
+        s, n = h.stamp.sec, h.stamp.nanosec
+    elif hasattr(msg, "timestamp") and hasattr(msg.timestamp, "seconds"):
+        s, n = msg.timestamp.seconds, msg.timestamp.nanos
+    else:
+        return None
+    return None if (s == 0 and n == 0) else s + n * 1e-9
+
+
+def decode_image(schema_name: str, msg: Any) -> np.ndarray:
+    """RGB uint8 [H, W, 3]. Raises ValueError on undecodable data or an unsupported encoding."""
+    if schema_name in ("sensor_msgs/msg/CompressedImage", "sensor_msgs/CompressedImage", "foxglove.CompressedImage"):
+        buf = np.frombuffer(bytes(msg.data), np.uint8)
+        img = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
+        if img is None:
+            raise ValueError(f"{msg.format or 'compressed'} image cannot be decoded ({buf.size} bytes)")
+        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    if schema_name in ("sensor_msgs/msg/Image", "sensor_msgs/Image", "foxglove.RawImage"):
+        h, w, step, enc = int(msg.height), int(msg.width), int(msg.step), str(msg.encoding).lower()
+        ch = {"rgb8": 3, "bgr8": 3, "mono8": 1}.get(enc)
+        if ch is None:
+            raise ValueError(f"unsupported raw image encoding {msg.encoding!r} (rgb8, bgr8, mono8)")
+        data = np.frombuffer(bytes(msg.data), np.uint8)
+        if step < w * ch or data.size < h * step:
+            raise ValueError(f"raw image has {data.size} bytes, expected {h}x{step}")
+        img = data[: h * step].reshape(h, step)[:, : w * ch].reshape(h, w, ch)
+        if enc == "mono8":
+            return np.repeat(img, 3, axis=2)
+        return img[..., ::-1].copy() if enc == "bgr8" else img.copy()
+    raise ValueError(f"message type {schema_name!r} is not an image type")
+
+
+def joint_vector(msg: Any, joints: list[str], field: str) -> np.ndarray | None:
+    """The named joints' values in the given order, or None when a joint is missing."""
+    names = list(msg.name)
+    vals = list(getattr(msg, field))
+    try:
+        return np.array([vals[names.index(j)] for j in joints], np.float64)
+    except (ValueError, IndexError):
+        return None
+
+
+def camera_info(schema_name: str, msg: Any) -> dict[str, Any]:
+    k = list(getattr(msg, "k", None) or getattr(msg, "K", []))
+    d = list(getattr(msg, "d", None) or getattr(msg, "D", []))
+    return {
+        "width": int(msg.width), "height": int(msg.height), "K": [float(x) for x in k], "D": [float(x) for x in d],
+        "distortion_model": str(getattr(msg, "distortion_model", "")), "source_type": schema_name,
+    }

@@ -22,9 +22,12 @@ from focal_prep.config import GripperEventsParams, TaskManifest, load_run_config
 from focal_prep.engine import build_plan, run_plan  # noqa: E402
 
 
+DEMO = sys.argv[1] if len(sys.argv) > 1 else "robosuite"  # or "synthetic"
+
+
 def main() -> None:
     tmp = Path(tempfile.mkdtemp())
-    raw = yaml.safe_load((ROOT / "manifests/demo/synthetic.yaml").read_text())
+    raw = yaml.safe_load((ROOT / f"manifests/demo/{DEMO}.yaml").read_text())
     raw["output_root"] = str(tmp / "out")
     cfg_path = ROOT / "manifests/demo" / f".bench-{os.getpid()}.yaml"
     cfg_path.write_text(yaml.safe_dump(raw))
@@ -36,11 +39,11 @@ def main() -> None:
         report = run_plan(plan, progress=False)
         total = time.perf_counter() - t0
         assert report.ok, report.describe()
-        print(f"demo: {len(plan.episodes)} episodes, {n_frames} frames, 2 views of 128x128 (reference teachers, CPU, 1 process)")
+        print(f"{DEMO} demo: {len(plan.episodes)} episodes, {n_frames} frames, 2 views of 128x128 (reference teachers, CPU, 1 process)")
         for s, secs in report.seconds_per_stage.items():
             print(f"  {s:9s} {secs:7.2f} s  {secs / n_frames * 1e3:8.2f} ms/frame")
         print(f"  {'total':9s} {total:7.2f} s")
-        rel = cfg.path(cfg.output_root) / "releases/synthetic-demo/1"
+        rel = cfg.path(cfg.output_root) / "releases" / cfg.stages.release.name / cfg.stages.release.version
         man = json.loads((rel / "manifest.json").read_text())
         print("valid rows (of %d):" % man["counts"]["rows"])
         for b in ("geometry", "motion"):
@@ -51,8 +54,8 @@ def main() -> None:
         from focal_prep.sources import open_source
 
         src = open_source(cfg.path(cfg.dataset.root))
-        tasks = TaskManifest.model_validate(yaml.safe_load((ROOT / "manifests/demo/synthetic_tasks.yaml").read_text()))
-        gt = json.loads((ROOT / "demo/synthetic/ground_truth.json").read_text())["episodes"]
+        tasks = TaskManifest.model_validate(yaml.safe_load(cfg.path(cfg.tasks).read_text()))
+        gt = json.loads(cfg.path(cfg.stages.annotate.manual.path).read_text())["episodes"]
         ann = GripperEventsAnnotator(GripperEventsParams())
         errs = []
         for ep in src.episodes():

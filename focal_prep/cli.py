@@ -129,6 +129,13 @@ def cmd_convert(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
+    if args.kind == "robosuite":
+        from .demo.robosuite_demo import make_robosuite_demo
+
+        res = make_robosuite_demo(Path(args.out), episodes_per_task=args.episodes_per_task, size=args.size, seed=args.seed, max_frames=args.max_frames)
+        secs = res["seconds_per_episode"]
+        print(f"wrote {args.out}: {len(secs)} episodes, frames {res['frames']}, {sum(secs) / len(secs):.1f} s per episode")
+        return 0
     from .demo.synthetic import make_synthetic_demo
 
     out = make_synthetic_demo(Path(args.out), episodes_per_task=args.episodes_per_task, size=args.size, seed=args.seed, write_config=not args.data_only)
@@ -186,12 +193,14 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("config", help="conversion config YAML (README: Real-world recordings)")
     c.set_defaults(func=cmd_convert)
 
-    d = sub.add_parser("demo", help="write the small synthetic dataset used by tests (not a simulator)")
+    d = sub.add_parser("demo", help="generate a demo dataset: robosuite (simulator, needs the sim extra) or synthetic (drawn, for tests)")
     d.add_argument("out")
+    d.add_argument("--kind", choices=["robosuite", "synthetic"], default="robosuite")
+    d.add_argument("--max-frames", type=int, default=None, help="robosuite: stop recording an episode after this many frames")
     d.add_argument("--episodes-per-task", type=int, default=2)
     d.add_argument("--size", type=int, default=128)
     d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--data-only", action="store_true", help="no run.yaml/tasks.yaml (the shipped instance keeps them in manifests/demo)")
+    d.add_argument("--data-only", action="store_true", help="synthetic: no run.yaml/tasks.yaml (the shipped instance keeps them in manifests/demo)")
     d.set_defaults(func=cmd_demo)
     return p
 

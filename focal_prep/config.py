@@ -78,6 +78,9 @@ class ManualAnnotatorParams(Strict):
 class GripperEventsParams(Strict):
     state_key: str = "state"
     gripper_dims: list[int] = Field(default_factory=lambda: [-2, -1], description="State dims of the gripper fingers.")
+    reduce: Literal["spread", "mean"] = Field(
+        "spread", description="spread: max - min over the dims (finger distance; LIBERO and robosuite fingers have opposite signs); mean"
+    )
     closing: Literal["decreasing", "increasing"] = Field(
         "decreasing", description="Whether the finger signal shrinks or grows while the gripper closes."
     )

@@ -34,5 +34,11 @@ def library_versions() -> dict[str, str | None]:
             libs[name] = metadata.version(name)
         except metadata.PackageNotFoundError:
             libs[name] = None
+    try:
+        import cv2
+
+        libs["cv2"] = cv2.__version__  # opencv-python and -headless can both be installed: record the one in use
+    except ImportError:
+        libs["cv2"] = None
     libs["python"] = platform.python_version()
     return libs

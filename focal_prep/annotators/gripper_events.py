@@ -2,9 +2,11 @@
 close/open transitions (pick ends when the gripper has closed, place ends when it has
 opened, ...).
 
-The gripper signal is the mean of the configured state dimensions (finger positions). The
-ends of its first n-1 transitions (smoothed velocity above 2% of its range) become the n-1
-boundaries.
+The gripper signal is the spread (max - min) of the configured state dimensions, i.e. the
+finger distance when the two fingers have opposite signs (LIBERO, robosuite), or their mean.
+Its transitions (smoothed velocity above 2% of its range) are grasps and releases; taking
+them alternately from the first grasp, the ends of the first n-1 become the n-1 boundaries.
+Subtasks that end without a gripper motion (pushing a drawer shut) get no event of their own.
 When there are fewer events than boundaries, the remaining boundaries are spread evenly over
 the last segment and the repair is recorded.
 """
@@ -57,12 +59,19 @@ class GripperEventsAnnotator:
         ep, T, n = episode.episode_index, episode.length, len(task.subtasks)
         state = source.column(episode, self.p.state_key)
         try:
-            signal = state[:, self.p.gripper_dims].mean(axis=1)
+            g = state[:, self.p.gripper_dims]
+            signal = g.max(axis=1) - g.min(axis=1) if self.p.reduce == "spread" and g.shape[1] > 1 else g.mean(axis=1)
         except IndexError:
             raise DataError(f"gripper_dims {self.p.gripper_dims} are out of range for a state of {state.shape[1]} dims", episode=ep, field=self.p.state_key) from None
         events = gripper_events(signal, self.p.closing, self.p.smooth_frames, self.p.min_gap_frames)
-        # a subtask ends when its gripper motion completes (grasped, released)
-        bounds = [end for _, end, _ in events if 0 < end < T][: n - 1]
+        # a subtask ends when its gripper motion completes; grasps and releases alternate,
+        # starting with a grasp (an opening before the first grasp, e.g. at reset, is skipped)
+        bounds, expect = [], "close"
+        for _, end, kind in events:
+            if kind == expect and 0 < end < T:
+                bounds.append(end)
+                expect = "open" if expect == "close" else "close"
+        bounds = bounds[: n - 1]
         repairs = []
         if len(bounds) < n - 1:
             last = bounds[-1] if bounds else 0

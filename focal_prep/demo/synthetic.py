@@ -11,7 +11,7 @@ Tasks:
   plate (bowl, plate), close the drawer (drawer);
 - "put the cube in the box": pick the cube (cube), put it in the box (cube, box).
 Two cameras: ``image`` (agent view, the whole table) and ``wrist_image`` (a 2x zoom that
-follows the gripper). State f32[8] (gripper xy, zeros, two finger positions), actions f32[7].
+follows the gripper). State f32[8] (gripper xy, zeros, two finger positions of opposite sign), actions f32[7].
 """
 
 from __future__ import annotations
@@ -179,7 +179,7 @@ def state_actions(frames: list[Scene]) -> tuple[np.ndarray, np.ndarray]:
     st = np.zeros((len(frames), 8), np.float32)
     for i, sc in enumerate(frames):
         st[i, :2] = sc.gripper
-        st[i, 6:] = sc.finger
+        st[i, 6], st[i, 7] = sc.finger, -sc.finger  # finger joints have opposite signs, as in LIBERO
     act = np.zeros((len(frames), 7), np.float32)
     act[:-1, :2] = np.diff(st[:, :2], axis=0) * FPS
     act[:, 6] = np.where(st[:, 6] < OPEN / 2, 1.0, -1.0)

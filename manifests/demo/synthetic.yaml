@@ -9,7 +9,7 @@ views:
   motion: image                    # the agent view
 horizon: 10                        # H: action chunk length in frames
 clip_frames: 10                    # K: future frames per motion clip
-output_root: ../../out/demo
+output_root: ../../out/synthetic
 split:
   default: train
   assign: {val: [3]}

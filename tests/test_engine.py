@@ -173,3 +173,24 @@ def test_unit_directories_are_complete(demo_copy):
         assert rec.parent.name == r["fingerprint"][:20]
         for name, size in r["outputs"].items():
             assert (rec.parent / name).stat().st_size == size
+
+
+def test_planning_fails_early_on_a_missing_view_or_a_mismatched_sidecar(demo_copy):
+    from focal_prep.errors import DataError
+
+    cfg = load_run_config(demo_copy(**{"views": {"geometry": ["image", "agentview_rgb"], "motion": "image"}}))
+    with pytest.raises(DataError, match="camera key 'agentview_rgb' is not in the dataset") as e:
+        build_plan(cfg)
+    assert "info.json" in str(e.value)
+    import yaml
+
+    raw = yaml.safe_load(cfg.source_path.read_text())
+    raw["views"]["geometry"] = ["image", "wrist_image"]
+    cfg.source_path.write_text(yaml.safe_dump(raw))
+    cfg = load_run_config(cfg.source_path)
+    side = cfg.path(cfg.stages.masks.sim.sidecar) / "meta.json"
+    meta = json.loads(side.read_text())
+    meta["episodes"]["2"] = {"length": 5}
+    side.write_text(json.dumps(meta))
+    with pytest.raises(DataError, match="sidecar describes 3 episodes but the dataset has 2"):
+        build_plan(cfg, until="masks")

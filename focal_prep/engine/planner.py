@@ -149,6 +149,7 @@ def build_plan(
     for name in selected:
         spec = plan.spec(name)
         st = stages[name]
+        st.check(config, all_episodes)
         params = st.params(config)
         base = {"stage": name, "code_version": st.version, "params": params}
         units: list[PlannedUnit] = []

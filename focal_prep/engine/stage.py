@@ -138,6 +138,10 @@ class Stage:
         hash a file's content instead of naming its path)."""
         return {}
 
+    def check(self, config: "RunConfig", episodes: list["EpisodeInfo"]) -> None:
+        """Checks at planning time that fail the whole run early (raise a FocalPrepError),
+        e.g. a configured camera that the dataset lacks."""
+
     def unit_inputs(self, config: "RunConfig", episode: "EpisodeInfo") -> dict[str, Any]:
         """Extra per-episode inputs to fingerprint (e.g. the hash of a sidecar file)."""
         return {}

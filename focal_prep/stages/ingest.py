@@ -25,6 +25,14 @@ class IngestStage(Stage):
             "timestamp_tolerance_s": config.dataset.timestamp_tolerance_s,
         }
 
+    def check(self, config: RunConfig, episodes) -> None:
+        from ..sources import open_source
+
+        d = config.dataset
+        src = open_source(config.path(d.root), d.format, d.timestamp_tolerance_s, d.repo_id)
+        for view in dict.fromkeys([*config.views.geometry, config.views.motion]):
+            src.camera(view)  # a DataError naming info.json and the key
+
     def run(self, ctx: UnitContext) -> dict[str, Any]:
         ep, src = ctx.episode, ctx.source
         assert ep is not None

@@ -29,6 +29,11 @@ class MasksStage(Stage):
         ident = {"kind": "none"} if p.source == "none" else make_mask_source(p, config).identity()
         return {"source": ident, "views": self.views(config), "near_full_fraction": p.near_full_fraction}
 
+    def check(self, config: RunConfig, episodes) -> None:
+        p = config.stages.masks
+        if p.source == "sim":
+            make_mask_source(p, config).check_dataset(len(episodes))
+
     def unit_inputs(self, config: RunConfig, episode) -> dict[str, Any]:
         p = config.stages.masks
         if p.source == "sim":
@@ -50,7 +55,10 @@ class MasksStage(Stage):
         masks.save(ctx.out_dir / MASKS_FILE)
         qa = mask_qa(masks, views, entities, p.near_full_fraction)
         write_json_atomic(ctx.out_dir / "qa.json", qa)
-        return {"entities": entities, "flags": sum(len(q["near_full_frames"]) for v in qa.values() for q in v.values())}
+        never = [f"{v}/{e}" for v, per in qa.items() for e, q in per.items() if q["empty_rate"] == 1.0]
+        if never:
+            ctx.log.warning("entities never visible: %s (their masks are empty in every frame of that view)", ", ".join(never))
+        return {"entities": entities, "flags": sum(len(q["near_full_frames"]) for v in qa.values() for q in v.values()), "never_visible": never}
 
 
 def mask_qa(masks: EpisodeMasks, views: list[str], entities: list[str], near_full: float) -> dict[str, dict[str, Any]]:
@@ -64,5 +72,6 @@ def mask_qa(masks: EpisodeMasks, views: list[str], entities: list[str], near_ful
                 "empty_rate": float(np.mean(area == 0)),
                 "mean_area": float(area.mean()),
                 "near_full_frames": np.nonzero(area >= near_full)[0].tolist(),
+                "never_visible": bool((area == 0).all()),
             }
     return out

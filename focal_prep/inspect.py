@@ -121,8 +121,9 @@ def write_recording(cfg: RunConfig, episodes: list[int], path: Path | None, scop
     elif spawn:
         rec.spawn(default_blueprint=blueprint)
     elif serve:
-        rec.serve_grpc(default_blueprint=blueprint)
-        rr.serve_web_viewer(connect_to=None)
+        url = rec.serve_grpc(default_blueprint=blueprint)
+        rr.serve_web_viewer(connect_to=url, open_browser=False)
+        print(f"serving the recording at {url} (web viewer on http://localhost:9090); Ctrl-C to stop")
     geo_teacher = make_geometry_teacher(cfg.stages.geometry.teacher)
     mot_teacher = make_motion_teacher(cfg.stages.motion.teacher)
     summary: dict[str, Any] = {"episodes": {}}
@@ -192,7 +193,15 @@ def write_recording(cfg: RunConfig, episodes: list[int], path: Path | None, scop
                     rec.log(f"{base}/mass/motion_{s}", rr.Scalars(float(targets[f"motion|mass|{s}"][t])))
         summary["episodes"][epi] = {"frames": ep.length, "entities": entities}
     rec.flush()
-    rec.disconnect()
+    if serve:
+        import time
+
+        try:
+            while True:
+                time.sleep(1)
+        except KeyboardInterrupt:
+            pass
+    rec.disconnect()  # writes the file's footer
     return summary
 
 

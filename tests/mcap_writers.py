@@ -113,7 +113,7 @@ def write_ros2(path: Path, duration: float = 3.0, fps: float = 10.0, joint_hz: f
         pb = _protobuf_channels(wr) if protobuf_images else None
         for lt, topic, typ, msg in msgs:
             ns = int(round(lt * 1e9))
-            if pb is not None and typ == "sensor_msgs/msg/CompressedImage":
+            if pb is not None and typ in ("sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/CameraInfo"):
                 pb(topic, msg, ns)
                 continue
             wr.write_message(topic, schemas[typ], msg, log_time=ns, publish_time=ns)
@@ -122,19 +122,26 @@ def write_ros2(path: Path, duration: float = 3.0, fps: float = 10.0, joint_hz: f
 
 
 def _protobuf_channels(wr):
-    """Write camera frames as foxglove.CompressedImage (protobuf) into the same file."""
+    """Write camera frames and calibration as foxglove.CompressedImage / CameraCalibration
+    (protobuf) into the same file, on /camera/image/foxglove and /camera/calibration."""
+    from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
     from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
     from mcap_protobuf.schema import register_schema
 
     inner = wr._writer  # the mcap writer under the ROS 2 one: one file, two encodings
-    schema_id = register_schema(inner, CompressedImage)
+    schema_ids = {"img": register_schema(inner, CompressedImage), "cal": register_schema(inner, CameraCalibration)}
     channels: dict[str, int] = {}
 
     def write(topic: str, msg: dict, ns: int) -> None:
-        topic = topic.replace("/compressed", "/foxglove")
+        kind = "cal" if "k" in msg else "img"
+        topic = "/camera/calibration" if kind == "cal" else topic.replace("/compressed", "/foxglove")
         if topic not in channels:
-            channels[topic] = inner.register_channel(topic=topic, message_encoding="protobuf", schema_id=schema_id)
-        pbm = CompressedImage(format="jpeg", data=msg["data"], frame_id="camera")
+            channels[topic] = inner.register_channel(topic=topic, message_encoding="protobuf", schema_id=schema_ids[kind])
+        if kind == "cal":
+            pbm = CameraCalibration(frame_id="camera", width=msg["width"], height=msg["height"], distortion_model=msg["distortion_model"],
+                                    D=msg["d"], K=msg["k"], R=msg["r"], P=msg["p"])
+        else:
+            pbm = CompressedImage(format="jpeg", data=msg["data"], frame_id="camera")
         pbm.timestamp.seconds, pbm.timestamp.nanos = msg["header"]["stamp"]["sec"], msg["header"]["stamp"]["nanosec"]
         inner.add_message(channel_id=channels[topic], log_time=ns, data=pbm.SerializeToString(), publish_time=ns)
 

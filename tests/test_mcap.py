@@ -82,9 +82,10 @@ def test_raw_images(tmp_path, encoding):
 
 def test_foxglove_protobuf_images(tmp_path):
     rec = write_ros2(tmp_path / "rec" / "fox.mcap", duration=1.0, protobuf_images=True)
-    cfg = load_mcap_config(config(tmp_path, rec, cameras={"image": {"topic": "/camera/image/foxglove"}}))
+    cfg = load_mcap_config(config(tmp_path, rec, cameras={"image": {"topic": "/camera/image/foxglove", "info_topic": "/camera/calibration"}}))
     out = align_recording(rec, cfg)
     assert out["arrays"]["image|image"].shape[1:] == (48, 64, 3)
+    assert out["camera_info"]["image"]["K"] == K and out["camera_info"]["image"]["source_type"] == "foxglove.CameraCalibration"
     assert out["report"]["alignment"]["dropped"] == 0
 
 

@@ -88,6 +88,13 @@ def _read(path: Path, topics: list[str], seeking: bool) -> Streams:
     return out
 
 
+def _by_clock(samples: list[Sample], clock: str) -> tuple[list[Sample], np.ndarray, int]:
+    """Samples ordered by the configured clock, their times, and how many fell back to log time."""
+    ordered = sorted(samples, key=lambda s: s.log_time if clock == "log" or s.stamp is None else s.stamp)
+    t, fallback = _clock(ordered, clock)
+    return ordered, t, fallback
+
+
 def _clock(samples: list[Sample], clock: str) -> tuple[np.ndarray, int]:
     """Times per the configured clock; header stamps fall back to log time where absent."""
     if clock == "log":
@@ -129,8 +136,7 @@ def align_recording(path: Path, cfg: McapConvertConfig) -> dict[str, Any]:
     dists: dict[str, np.ndarray] = {}
     areport = AlignReport(grid=len(grid))
     for view, c in cams.items():
-        samples = sorted(st.samples[c.topic], key=lambda s: s.stamp if (cfg.clock == "header" and s.stamp is not None) else s.log_time)
-        t, fb = _clock(samples, cfg.clock)
+        samples, t, fb = _by_clock(st.samples[c.topic], cfg.clock)
         report["clock_fallbacks"][c.topic] = fb
         j, dist = nearest(t, grid)
         dists[view] = dist
@@ -139,8 +145,7 @@ def align_recording(path: Path, cfg: McapConvertConfig) -> dict[str, Any]:
         ok &= ~stale
         picks[view] = j
         st.samples[c.topic] = samples
-    state_s = sorted(st.samples[cfg.state.topic], key=lambda s: s.log_time if cfg.clock == "log" or s.stamp is None else s.stamp)
-    ts, fb = _clock(state_s, cfg.clock)
+    state_s, ts, fb = _by_clock(st.samples[cfg.state.topic], cfg.clock)
     report["clock_fallbacks"][cfg.state.topic] = fb
     vecs = [joint_vector(s.value, cfg.state.joints, cfg.state.field) for s in state_s]
     keep = [i for i, v in enumerate(vecs) if v is not None]
@@ -150,8 +155,7 @@ def align_recording(path: Path, cfg: McapConvertConfig) -> dict[str, Any]:
     why[~s_ok & ok] = f"state: no sample within {cfg.max_staleness_s}s"
     ok &= s_ok
     if cfg.gripper is not None:
-        g_s = sorted(st.samples[cfg.gripper.topic], key=lambda s: s.log_time if cfg.clock == "log" or s.stamp is None else s.stamp)
-        tg, _ = _clock(g_s, cfg.clock)
+        g_s, tg, _ = _by_clock(st.samples[cfg.gripper.topic], cfg.clock)
         gv = [joint_vector(s.value, cfg.gripper.joints, cfg.gripper.field) for s in g_s]
         gk = [i for i, v in enumerate(gv) if v is not None]
         if not gk:
@@ -162,8 +166,7 @@ def align_recording(path: Path, cfg: McapConvertConfig) -> dict[str, Any]:
         state = np.concatenate([state, grip], axis=1)
     if cfg.actions.source == "topic":
         a = cfg.actions.topic
-        a_s = sorted(st.samples[a.topic], key=lambda s: s.log_time if cfg.clock == "log" or s.stamp is None else s.stamp)
-        ta, _ = _clock(a_s, cfg.clock)
+        a_s, ta, _ = _by_clock(st.samples[a.topic], cfg.clock)
         av = [joint_vector(s.value, a.joints, a.field) for s in a_s]
         ak = [i for i, v in enumerate(av) if v is not None]
         actions, a_ok = interpolate(ta[ak], np.stack([av[i] for i in ak]), grid, cfg.max_staleness_s)

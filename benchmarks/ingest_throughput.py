@@ -47,8 +47,8 @@ def write_v3(root: Path, eps: list[dict]) -> Path:
     return root
 
 
-def batched_fps(root: Path) -> tuple[float, int]:
-    src = open_source(root)
+def batched_fps(root: Path, backend: str = "pyav") -> tuple[float, int]:
+    src = open_source(root, video_backend=backend)
     eps = src.episodes()
     t0 = time.perf_counter()
     n = 0
@@ -82,6 +82,13 @@ def main() -> None:
         print(f"LeRobotDataset.__getitem__ (v3.0, pyav, item by item): {base:8.1f} frames/s  (baseline)")
         print(f"focal-prep batched decode, v3.0 video:                 {f30:8.1f} frames/s  ({f30 / base:.1f}x)")
         print(f"focal-prep batched decode, v2.0 PNG in parquet:        {f20:8.1f} frames/s  ({f20 / base:.1f}x)")
+        from focal_prep.sources.decode import torchcodec_available
+
+        if torchcodec_available():
+            ftc, _ = batched_fps(v30, "torchcodec")
+            print(f"focal-prep batched decode, v3.0 video, torchcodec:     {ftc:8.1f} frames/s  ({ftc / base:.1f}x)")
+        else:
+            print("torchcodec does not load here (no system FFmpeg): not measured")
 
 
 if __name__ == "__main__":

@@ -29,6 +29,9 @@ class DatasetConfig(Strict):
     repo_id: str = Field("local/dataset", description="Name recorded in provenance.")
     format: Literal["auto", "v3.0", "v2.1", "v2.0"] = "auto"
     timestamp_tolerance_s: float = Field(1e-3, gt=0, description="Allowed |timestamp - frame_index/fps|.")
+    video_backend: Literal["pyav", "torchcodec", "auto"] = Field(
+        "pyav", description="pyav (bundled FFmpeg: the same pixels everywhere), torchcodec (needs a system FFmpeg), auto"
+    )
 
 
 class ViewsConfig(Strict):

@@ -95,10 +95,10 @@ def write_recording(cfg: RunConfig, episodes: list[int], path: Path | None, scop
     import rerun as rr
     import rerun.blueprint as rrb
 
-    from .sources import open_source
+    from .sources import source_for
 
     d = cfg.dataset
-    src = open_source(cfg.path(d.root), d.format, d.timestamp_tolerance_s, d.repo_id)
+    src = source_for(cfg)
     eps = {e.episode_index: e for e in src.episodes()}
     rec = rr.RecordingStream("focal-prep", recording_id=f"focal-prep-{'-'.join(map(str, episodes))}")
     views = list(dict.fromkeys([*cfg.views.geometry, cfg.views.motion]))

@@ -145,3 +145,21 @@ def test_corrupt_video_frame(v21_dataset):
     with pytest.raises(DataError) as e:
         src.frames(src.episodes()[0], "image")
     assert "episode_000000.mp4" in str(e.value) and "episode 0" in str(e.value) and "frame" in str(e.value)
+
+
+def test_torchcodec_backend_matches_pyav_or_is_refused(demo_src):
+    from focal_prep.sources.decode import torchcodec_available
+
+    pyav = open_source(demo_src / "dataset")
+    ep = pyav.episodes()[0]
+    ref = pyav.frames(ep, "image")
+    auto = open_source(demo_src / "dataset", video_backend="auto")
+    if torchcodec_available():  # a system FFmpeg is present
+        tc = open_source(demo_src / "dataset", video_backend="torchcodec")
+        got = tc.frames(ep, "image")
+        assert got.shape == ref.shape and np.abs(got.astype(int) - ref).max() <= 2  # the same frames, decoder rounding aside
+        assert auto.video_backend == "torchcodec"
+    else:
+        assert auto.video_backend == "pyav"
+        with pytest.raises(DataError, match="torchcodec does not load"):
+            open_source(demo_src / "dataset", video_backend="torchcodec").frames(ep, "image")

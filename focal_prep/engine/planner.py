@@ -128,13 +128,12 @@ def build_plan(
     force: bool = False,
     all_episodes: list[EpisodeInfo] | None = None,
 ) -> Plan:
-    from ..sources import open_source
+    from ..sources import source_for
 
     specs = load_stage_specs()
     selected, requested = select_stages(specs, stage, until)
     if all_episodes is None:
-        d = config.dataset
-        all_episodes = open_source(config.path(d.root), d.format, d.timestamp_tolerance_s, d.repo_id).episodes()
+        all_episodes = source_for(config).episodes()
     chosen = all_episodes
     if episodes is not None:
         known = {e.episode_index for e in all_episodes}

@@ -116,10 +116,9 @@ class UnitContext:
 
     @cached_property
     def source(self) -> "DatasetSource":
-        from ..sources import open_source
+        from ..sources import source_for
 
-        d = self.config.dataset
-        return open_source(self.config.path(d.root), d.format, d.timestamp_tolerance_s, d.repo_id)
+        return source_for(self.config)
 
     @property
     def log(self) -> logging.LoggerAdapter:

@@ -24,13 +24,12 @@ from .reader import ReleaseReader
 
 def audit_release(release: Path, config: Path, rows: int | None = None, atol: float = 1e-5) -> dict[str, Any]:
     from ..engine import build_plan
-    from ..sources import open_source
+    from ..sources import source_for
 
     cfg = load_run_config(config)
     plan = build_plan(cfg, until="motion")
     reader = ReleaseReader(release, scopes=SCOPES, raw=True)
-    d = cfg.dataset
-    src = open_source(cfg.path(d.root), d.format, d.timestamp_tolerance_s, d.repo_id)
+    src = source_for(cfg)
     eps = {e.episode_index: e for e in plan.episodes}
     results: list[dict[str, Any]] = []
     for branch in ("geometry", "motion"):

@@ -45,6 +45,39 @@ def decode_video(path: str, start_s: float, length: int, fps: float, tolerance_s
     return np.stack(out)  # type: ignore[arg-type]
 
 
+_TORCHCODEC: object | None = None
+
+
+def torchcodec_available() -> bool:
+    """torchcodec needs a system FFmpeg; without one its import fails (then PyAV is used)."""
+    global _TORCHCODEC
+    if _TORCHCODEC is None:
+        try:
+            from torchcodec.decoders import VideoDecoder
+
+            _TORCHCODEC = VideoDecoder
+        except Exception:
+            _TORCHCODEC = False
+    return bool(_TORCHCODEC)
+
+
+def decode_video_torchcodec(path: str, start_s: float, length: int, fps: float, tolerance_s: float, *, episode: int | None = None) -> np.ndarray:
+    """The same frames as ``decode_video`` through torchcodec (one batched, seek-accurate call)."""
+    if not torchcodec_available():
+        raise DataError("video_backend 'torchcodec' was asked for but torchcodec does not load (it needs a system FFmpeg)", file=path, episode=episode)
+    ts = [start_s + i / fps for i in range(length)]
+    try:
+        dec = _TORCHCODEC(path)  # type: ignore[operator]
+        batch = dec.get_frames_played_at(seconds=ts)
+    except Exception as e:
+        raise DataError(f"video cannot be decoded: {type(e).__name__}: {e}", file=path, episode=episode) from None
+    got = batch.pts_seconds.numpy()
+    bad = np.nonzero(np.abs(got - np.array(ts)) > max(tolerance_s, 0.5 / fps))[0]
+    if bad.size:
+        raise DataError(f"frame at t={ts[bad[0]]:.3f}s is missing (nearest frame at {got[bad[0]]:.3f}s)", file=path, episode=episode, frame=int(bad[0]))
+    return batch.data.permute(0, 2, 3, 1).numpy().copy()
+
+
 def decode_embedded_images(cells: list, *, file: str, episode: int, field: str) -> np.ndarray:
     """Images stored in parquet as {bytes, path} structs (HF datasets' Image feature) or raw bytes."""
     frames = []

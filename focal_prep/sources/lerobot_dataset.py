@@ -87,18 +87,27 @@ def _detect_version(root: Path) -> str:
     return version
 
 
-def open_source(root: str | Path, fmt: str = "auto", tolerance_s: float = 1e-3, repo_id: str = "local/dataset") -> "DatasetSource":
+def open_source(root: str | Path, fmt: str = "auto", tolerance_s: float = 1e-3, repo_id: str = "local/dataset", video_backend: str = "pyav") -> "DatasetSource":
     root = Path(root)
     version = _detect_version(root)
     if fmt != "auto" and fmt != version:
         raise DataError(f"config says format {fmt!r} but the dataset is {version!r}", file=str(root / "meta/info.json"))
-    return DatasetSource(root, version, tolerance_s, repo_id)
+    return DatasetSource(root, version, tolerance_s, repo_id, video_backend)
+
+
+def source_for(config) -> "DatasetSource":
+    """The source a run config names."""
+    d = config.dataset
+    return open_source(config.path(d.root), d.format, d.timestamp_tolerance_s, d.repo_id, d.video_backend)
 
 
 class DatasetSource:
     """Episode index and frame access for one local LeRobot dataset."""
 
-    def __init__(self, root: Path, version: str, tolerance_s: float, repo_id: str) -> None:
+    def __init__(self, root: Path, version: str, tolerance_s: float, repo_id: str, video_backend: str = "pyav") -> None:
+        if video_backend == "auto":
+            video_backend = "torchcodec" if decode.torchcodec_available() else "pyav"
+        self.video_backend = video_backend
         self.root = Path(root)
         self.version = version
         self.tolerance_s = tolerance_s
@@ -295,7 +304,8 @@ class DatasetSource:
         cam = ep.cameras.get(key) or self.camera(key)
         if cam.storage == "video":
             path, t0, _ = ep.video_files[key]
-            arr = decode.decode_video(path, t0, ep.length, ep.fps, self.tolerance_s, episode=ep.episode_index)
+            fn = decode.decode_video_torchcodec if self.video_backend == "torchcodec" else decode.decode_video
+            arr = fn(path, t0, ep.length, ep.fps, self.tolerance_s, episode=ep.episode_index)
         else:
             tbl = self.table(ep, [key])
             arr = decode.decode_embedded_images(tbl[key].to_pylist(), file=ep.data_file, episode=ep.episode_index, field=key)

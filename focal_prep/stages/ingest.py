@@ -23,13 +23,20 @@ class IngestStage(Stage):
             "views": views,
             "decode_check": config.stages.ingest.decode_check,
             "timestamp_tolerance_s": config.dataset.timestamp_tolerance_s,
+            "video_backend": self._backend(config),  # decoders may differ in the last bit of a pixel
         }
 
-    def check(self, config: RunConfig, episodes) -> None:
-        from ..sources import open_source
+    @staticmethod
+    def _backend(config: RunConfig) -> str:
+        from ..sources.decode import torchcodec_available
 
-        d = config.dataset
-        src = open_source(config.path(d.root), d.format, d.timestamp_tolerance_s, d.repo_id)
+        b = config.dataset.video_backend
+        return ("torchcodec" if torchcodec_available() else "pyav") if b == "auto" else b
+
+    def check(self, config: RunConfig, episodes) -> None:
+        from ..sources import source_for
+
+        src = source_for(config)
         for view in dict.fromkeys([*config.views.geometry, config.views.motion]):
             src.camera(view)  # a DataError naming info.json and the key
 

@@ -20,22 +20,31 @@ FRAMES = 12
 
 
 def test_regenerated_episode_matches_the_shipped_one(tmp_path):
-    from focal_prep.demo import robosuite_demo as R
+    """`focal-prep demo --kind robosuite` in a fresh interpreter (its own GL context), first
+    frames of each task's first episode, against the shipped instance."""
+    import os
+    import subprocess
+    import sys
 
     g = json.loads((SHIPPED / "sidecar/meta.json").read_text())["generator"]
-    env = R.make_env(g["size"], g["seed"])
-    task, ep_seed = R.episode_plan(g["episodes_per_task"], g["seed"])[0]
-    rec, starts = R.run_episode(env, task, R.entity_lut(env), ep_seed, max_frames=FRAMES)
-    env.close()
-    shipped = np.load(SHIPPED / "sidecar/episode_000000.npz")
-    for view in R.CAMERAS:
-        assert np.array_equal(np.stack(rec.seg[view]), shipped[f"seg|{view}"][:FRAMES])  # lossless masks: identical
-    src = open_source(SHIPPED / "dataset")
-    ep = src.episodes()[0]
-    assert ep.task == task
-    assert np.allclose(np.stack(rec.state), src.column(ep, "state")[:FRAMES], atol=1e-5)
-    video = src.frames(ep, "image")[:FRAMES].astype(int)
-    assert np.abs(np.stack(rec.rgb["image"]).astype(int) - video).mean() < 4  # AV1 is lossy
+    out = tmp_path / "regen"
+    cmd = [sys.executable, "-m", "focal_prep.cli", "demo", str(out), "--kind", "robosuite", "--episodes-per-task", "1",
+           "--size", str(g["size"]), "--seed", str(g["seed"]), "--max-frames", str(FRAMES)]
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "osmesa")}
+    env["PYOPENGL_PLATFORM"] = env.get("PYOPENGL_PLATFORM", env["MUJOCO_GL"])
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+    assert r.returncode == 0, r.stderr[-2000:]
+    new_src, old_src = open_source(out / "dataset"), open_source(SHIPPED / "dataset")
+    new_eps, old_eps = new_src.episodes(), old_src.episodes()
+    pairs = [(0, 0), (1, 1)]  # (regenerated, shipped): the shipped plan starts with the same two (task, seed)
+    for i, j in pairs:
+        a, b = np.load(out / f"sidecar/episode_{i:06d}.npz"), np.load(SHIPPED / f"sidecar/episode_{j:06d}.npz")
+        for view in ("image", "wrist_image"):
+            assert np.array_equal(a[f"seg|{view}"], b[f"seg|{view}"][:FRAMES]), (i, view)  # lossless masks: identical
+        assert new_eps[i].task == old_eps[j].task and new_eps[i].length == FRAMES
+        assert np.allclose(new_src.column(new_eps[i], "state"), old_src.column(old_eps[j], "state")[:FRAMES], atol=1e-5)
+        diff = np.abs(new_src.frames(new_eps[i], "image").astype(int) - old_src.frames(old_eps[j], "image")[:FRAMES])
+        assert diff.mean() < 4  # AV1 is lossy (and the first frames of a shorter video encode differently)
 
 
 def test_shipped_demo_is_consistent():

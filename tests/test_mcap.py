@@ -10,6 +10,7 @@ import yaml
 from focal_prep.config import load_mcap_config
 from focal_prep.convert.align import hold, interpolate, make_grid, nearest
 from focal_prep.convert.mcap import align_recording, convert_mcap
+from focal_prep.errors import DataError
 from focal_prep.sources import open_source
 
 from .mcap_writers import FINGER, JOINTS, K, frame_index_of, q, truncate_summary, write_ros2
@@ -117,12 +118,35 @@ def test_bad_recordings_are_flagged_and_never_stop_the_others(tmp_path):
     corrupt = by["d_corrupt.mcap"]
     assert corrupt["status"] == "ok"
     al = corrupt["report"]["alignment"]
-    assert al["dropped"] == 1 and "cannot be decoded" in al["dropped_examples"][0]["why"] and "/camera/image/compressed" in al["dropped_examples"][0]["why"]
+    assert al["dropped"] == 1 and al["undecodable"] == 1 and al["stale"] == 0 and "cannot be decoded" in al["dropped_examples"][0]["why"] and "/camera/image/compressed" in al["dropped_examples"][0]["why"]
     trunc = by["e_truncated.mcap"]
     assert trunc["status"] == "ok" and trunc["report"]["truncated"]
     assert res["episodes"] == 3
     src = open_source(cfg.path(cfg.output))
     assert [e.length for e in src.episodes()][0] == by["a_good.mcap"]["report"]["alignment"]["kept"]
+
+
+def test_stale_frames_are_dropped_and_counted(tmp_path, monkeypatch):
+    rec = write_ros2(tmp_path / "rec" / "gap.mcap", duration=3.0, jitter=0.0)
+    cfg = load_mcap_config(config(tmp_path, rec, max_staleness_s=0.03, max_dropped_fraction=0.5))
+    # joint states stop 1 s before the end: the last 10 grid frames have no state sample near
+    from focal_prep.convert import mcap as M
+
+    real = M.read_recording
+
+    def cut(path, topics):
+        st = real(path, topics)
+        st.samples["/joint_states"] = [s for s in st.samples["/joint_states"] if s.log_time < 1002.0]
+        return st
+
+    monkeypatch.setattr(M, "read_recording", cut)
+    out = align_recording(rec, cfg)
+    al = out["report"]["alignment"]
+    assert al["stale"] == al["dropped"] >= 9 and al["kept"] + al["dropped"] == al["grid_frames"]
+    assert "state: no sample within 0.03s" in al["dropped_examples"][0]["why"]
+    cfg = load_mcap_config(config(tmp_path, rec, max_staleness_s=0.03))
+    with pytest.raises(DataError, match=r"10 of 30 frames dropped \(max_dropped_fraction 0.2\)"):
+        align_recording(rec, cfg)
 
 
 def test_zero_header_stamps_fall_back_to_log_time(tmp_path):

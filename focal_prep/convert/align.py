@@ -19,10 +19,11 @@ class AlignReport:
     kept: int = 0
     dropped: list[tuple[float, str]] = field(default_factory=list)  # (grid time, why)
     duplicated: int = 0
-    stale: int = 0
 
     def to_json(self) -> dict:
-        return {"grid_frames": self.grid, "kept": self.kept, "dropped": len(self.dropped), "duplicated": self.duplicated,
+        stale = sum(1 for _, w in self.dropped if "no frame within" in w or "no sample within" in w)
+        return {"grid_frames": self.grid, "kept": self.kept, "dropped": len(self.dropped), "stale": stale,
+                "undecodable": sum(1 for _, w in self.dropped if "cannot be decoded" in w), "duplicated": self.duplicated,
                 "dropped_examples": [{"t": round(t, 4), "why": w} for t, w in self.dropped[:5]]}
 
 

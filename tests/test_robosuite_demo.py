@@ -40,7 +40,8 @@ def test_regenerated_episode_matches_the_shipped_one(tmp_path):
     for i, j in pairs:
         a, b = np.load(out / f"sidecar/episode_{i:06d}.npz"), np.load(SHIPPED / f"sidecar/episode_{j:06d}.npz")
         for view in ("image", "wrist_image"):
-            assert np.array_equal(a[f"seg|{view}"], b[f"seg|{view}"][:FRAMES]), (i, view)  # lossless masks: identical
+            differ = (a[f"seg|{view}"] != b[f"seg|{view}"][:FRAMES]).reshape(FRAMES, -1).sum(axis=1)
+            assert not differ.any(), f"episode {i} {view}: pixels differing per frame {differ.tolist()}"  # lossless masks: identical
         assert new_eps[i].task == old_eps[j].task and new_eps[i].length == FRAMES
         assert np.allclose(new_src.column(new_eps[i], "state"), old_src.column(old_eps[j], "state")[:FRAMES], atol=1e-5)
         diff = np.abs(new_src.frames(new_eps[i], "image").astype(int) - old_src.frames(old_eps[j], "image")[:FRAMES])

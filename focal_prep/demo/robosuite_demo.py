@@ -76,6 +76,11 @@ def make_env(size: int, seed: int):
         camera_names=list(CAMERAS.values()), camera_heights=size, camera_widths=size, camera_segmentations="element",
         control_freq=CONTROL_HZ, horizon=2000, ignore_done=True,
     )
+    # Warm up: robosuite's numba kernels compile on first use (unless cached); an episode
+    # that ran while they compiled came out different from one run with them compiled.
+    env.reset()
+    for _ in range(3):
+        env.step(np.zeros(env.action_dim))
     return env
 
 

@@ -15,7 +15,6 @@ from pathlib import Path
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import numpy as np  # noqa: E402
 
 from focal_prep.demo import synthetic  # noqa: E402
 from focal_prep.sources import open_source  # noqa: E402

@@ -86,14 +86,11 @@ def main() -> None:
         for i in idx:
             tds[int(i)]
         torch_rate = len(idx) / (time.perf_counter() - t0)
-        import pyarrow.parquet as pq
-
         shard = rel / man["shards"][0]["path"]
         t0 = time.perf_counter()
         for i in idx[:200]:
             np.load(shard)[int(i)]  # naive baseline: load the whole shard per row
         naive = 200 / (time.perf_counter() - t0)
-        del pq
         print(f"loader random access (subtask scope, both branches, standardized): numpy {np_rate:.0f} rows/s, torch {torch_rate:.0f} rows/s; "
               f"baseline np.load of the whole shard per row {naive:.0f} rows/s ({np_rate / naive:.1f}x)")
 

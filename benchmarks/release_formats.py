@@ -68,7 +68,7 @@ def main() -> None:
         t0 = time.perf_counter()
         for i in idx[:200]:
             rg = int(i) // 1024
-            row = pf.read_row_group(rg).slice(int(i) % 1024, 1)
+            pf.read_row_group(rg).slice(int(i) % 1024, 1)
         per = (time.perf_counter() - t0) / 200
         results.append(("parquet row by row (scaled from 200)", w, per * READS, (d / "t.parquet").stat().st_size))
     base = results[0][2]

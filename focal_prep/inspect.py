@@ -64,15 +64,14 @@ def _targets_from_release(release: Path, episode: int, length: int) -> dict[str,
 
     r = ReleaseReader(release, scopes=SCOPES, raw=True)
     pos = [r.position(episode, f) for f in range(length)]
-    c = r._cols
     out: dict[str, np.ndarray] = {}
     for s in SCOPES:
         out[f"geometry|target|{s}"] = np.stack([r.target("geometry", s, i, raw=True) for i in pos])
         out[f"motion|target|{s}"] = np.stack([r.target("motion", s, i, raw=True) for i in pos])
-        out[f"geometry|valid|{s}"] = np.array([c[f"geometry_valid_{s}"][i] for i in pos])
-        out[f"geometry|view_mass|{s}"] = np.array([c[f"geometry_view_mass_{s}"][i] for i in pos], np.float32)
-        out[f"motion|valid|{s}"] = np.array([c[f"motion_valid_{s}"][i] for i in pos])
-        out[f"motion|mass|{s}"] = np.array([c[f"motion_mass_{s}"][i] for i in pos], np.float32)
+        for key, col, dt in (("geometry|valid", "geometry_valid", bool), ("geometry|view_mass", "geometry_view_mass", np.float32),
+                             ("motion|valid", "motion_valid", bool), ("motion|mass", "motion_mass", np.float32)):
+            c = r.column(f"{col}_{s}")
+            out[f"{key}|{s}"] = np.array([c[i] for i in pos], dt)
     return out
 
 

@@ -3,7 +3,6 @@
 import json
 
 import numpy as np
-import pytest
 
 from focal_prep.config import load_run_config
 from focal_prep.engine import build_plan, run_plan

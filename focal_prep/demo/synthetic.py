@@ -16,7 +16,6 @@ follows the gripper). State f32[8] (gripper xy, zeros, two finger positions of o
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 from dataclasses import dataclass

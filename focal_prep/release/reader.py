@@ -53,6 +53,10 @@ class ReleaseReader:
     def __len__(self) -> int:
         return len(self._keys["index"])
 
+    def column(self, name: str) -> list:
+        """A column of rows.parquet (validity, masses, subtask text, ...), in row order."""
+        return self._cols[name]
+
     # pickling drops open memmaps: each worker process reopens its own lazily
     def __getstate__(self) -> dict[str, Any]:
         d = self.__dict__.copy()

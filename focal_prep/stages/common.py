@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -75,7 +74,3 @@ def check_finite(arr: np.ndarray, what: str, episode: int, frames: list[int] | n
     if bad.any():
         first = int(np.nonzero(bad.reshape(bad.shape[0], -1).any(axis=1))[0][0])
         raise DataError(f"{what} contain NaN or Inf", episode=episode, frame=int(frames[first]))
-
-
-def json_summary(**kw: Any) -> dict[str, Any]:
-    return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in kw.items()}

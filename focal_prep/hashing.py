@@ -45,18 +45,34 @@ def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
 
 
 class FileHashCache:
-    """SHA-256 of files, computed once per (path, size, mtime) within a process.
+    """SHA-256 of files, computed once per (path, size, mtime).
 
     LeRobot v3.0 packs many episodes into one video file; without this cache each episode
-    would re-hash the same file.
+    would re-hash the same file. With ``persist`` the hashes survive the process (a JSON file
+    under the output root), so planning a large dataset again does not re-read it.
     """
 
-    def __init__(self) -> None:
-        self._cache: dict[tuple[str, int, int], str] = {}
+    def __init__(self, persist: Path | None = None) -> None:
+        self._cache: dict[str, str] = {}
+        self.persist = persist
+        self._dirty = False
+        if persist is not None and persist.exists():
+            try:
+                self._cache = json.loads(persist.read_text())
+            except (json.JSONDecodeError, OSError):
+                self._cache = {}  # a damaged cache only costs re-hashing
 
     def __call__(self, path: str | Path) -> str:
         st = os.stat(path)
-        key = (str(Path(path).resolve()), st.st_size, st.st_mtime_ns)
+        key = f"{Path(path).resolve()}|{st.st_size}|{st.st_mtime_ns}"
         if key not in self._cache:
             self._cache[key] = sha256_file(path)
+            self._dirty = True
         return self._cache[key]
+
+    def save(self) -> None:
+        if self.persist is not None and self._dirty:
+            from .atomic import write_bytes_atomic
+
+            write_bytes_atomic(self.persist, canonical_json(self._cache).encode())
+            self._dirty = False

@@ -163,3 +163,19 @@ def test_torchcodec_backend_matches_pyav_or_is_refused(demo_src):
         assert auto.video_backend == "pyav"
         with pytest.raises(DataError, match="torchcodec does not load"):
             open_source(demo_src / "dataset", video_backend="torchcodec").frames(ep, "image")
+
+
+def test_file_hashes_persist_between_scans(tmp_path, v20_dataset, monkeypatch):
+    import focal_prep.hashing as H
+
+    cache = tmp_path / "hashes.json"
+    first = open_source(v20_dataset, hash_cache=cache).episodes()
+    calls = []
+    real = H.sha256_file
+    monkeypatch.setattr(H, "sha256_file", lambda p, *a: calls.append(p) or real(p, *a))
+    again = open_source(v20_dataset, hash_cache=cache).episodes()
+    assert calls == [] and [e.fingerprint for e in again] == [e.fingerprint for e in first]
+    p = v20_dataset / "data/chunk-000/episode_000001.parquet"
+    p.write_bytes(p.read_bytes())  # same content, new mtime: hashed again, same fingerprint
+    third = open_source(v20_dataset, hash_cache=cache).episodes()
+    assert [str(c) for c in calls] == [str(p)] and [e.fingerprint for e in third] == [e.fingerprint for e in first]

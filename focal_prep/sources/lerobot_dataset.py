@@ -87,24 +87,26 @@ def _detect_version(root: Path) -> str:
     return version
 
 
-def open_source(root: str | Path, fmt: str = "auto", tolerance_s: float = 1e-3, repo_id: str = "local/dataset", video_backend: str = "pyav") -> "DatasetSource":
+def open_source(root: str | Path, fmt: str = "auto", tolerance_s: float = 1e-3, repo_id: str = "local/dataset", video_backend: str = "pyav",
+                hash_cache: Path | None = None) -> "DatasetSource":
     root = Path(root)
     version = _detect_version(root)
     if fmt != "auto" and fmt != version:
         raise DataError(f"config says format {fmt!r} but the dataset is {version!r}", file=str(root / "meta/info.json"))
-    return DatasetSource(root, version, tolerance_s, repo_id, video_backend)
+    return DatasetSource(root, version, tolerance_s, repo_id, video_backend, hash_cache)
 
 
 def source_for(config) -> "DatasetSource":
-    """The source a run config names."""
+    """The source a run config names (file hashes cached under its output root)."""
     d = config.dataset
-    return open_source(config.path(d.root), d.format, d.timestamp_tolerance_s, d.repo_id, d.video_backend)
+    cache = config.path(config.output_root) / "cache" / "file_hashes.json"
+    return open_source(config.path(d.root), d.format, d.timestamp_tolerance_s, d.repo_id, d.video_backend, cache)
 
 
 class DatasetSource:
     """Episode index and frame access for one local LeRobot dataset."""
 
-    def __init__(self, root: Path, version: str, tolerance_s: float, repo_id: str, video_backend: str = "pyav") -> None:
+    def __init__(self, root: Path, version: str, tolerance_s: float, repo_id: str, video_backend: str = "pyav", hash_cache: Path | None = None) -> None:
         if video_backend == "auto":
             video_backend = "torchcodec" if decode.torchcodec_available() else "pyav"
         self.video_backend = video_backend
@@ -115,7 +117,7 @@ class DatasetSource:
         self.info = json.loads((self.root / "meta" / "info.json").read_text())
         self.fps = float(self.info["fps"])
         self.features: dict[str, dict] = self.info["features"]
-        self._hash = FileHashCache()
+        self._hash = FileHashCache(hash_cache)
 
     # ------------------------------------------------------------------ metadata
     @property
@@ -148,9 +150,9 @@ class DatasetSource:
 
     # ------------------------------------------------------------------ episode index
     def episodes(self) -> list[EpisodeInfo]:
-        if self.version == "v3.0":
-            return self._episodes_v3()
-        return self._episodes_v2()
+        eps = self._episodes_v3() if self.version == "v3.0" else self._episodes_v2()
+        self._hash.save()
+        return eps
 
     def _cameras(self) -> dict[str, CameraInfo]:
         return {k: self.camera(k) for k in self.camera_keys}

@@ -52,9 +52,10 @@ class StageSpec(BaseModel):
 
 
 def stage_defs_dir() -> Path:
-    """``stages/`` of a source checkout, or the copy packaged into the wheel."""
+    """The copy of ``stages/`` packaged into the wheel, else ``stages/`` of a source checkout
+    (editable installs)."""
     here = Path(__file__).resolve().parent.parent
-    for cand in (here.parent / "stages", here / "_stage_defs"):
+    for cand in (here / "_stage_defs", here.parent / "stages"):
         if cand.is_dir():
             return cand
     raise ConfigError("stage definitions not found (expected stages/ beside focal_prep/)")

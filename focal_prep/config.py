@@ -21,6 +21,18 @@ class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
+class FileConfig(Strict):
+    """A config read from a YAML file: its paths are relative to that file."""
+
+    source_path: Path | None = Field(None, exclude=True)  # set by the loader, not by users
+
+    def path(self, p: Path) -> Path:
+        """A path from the config, resolved against the config file's folder."""
+        if p.is_absolute() or self.source_path is None:
+            return p
+        return (self.source_path.parent / p).resolve()
+
+
 # ----------------------------------------------------------------------------- dataset
 
 
@@ -171,7 +183,7 @@ class StagesConfig(Strict):
     release: ReleaseParams | None = None
 
 
-class RunConfig(Strict):
+class RunConfig(FileConfig):
     dataset: DatasetConfig
     tasks: Path | None = Field(None, description="Task manifest: subtask descriptions and entities per task.")
     views: ViewsConfig
@@ -183,15 +195,6 @@ class RunConfig(Strict):
         "fail", description="'exclude' drops an unusable episode, records why, and reports it."
     )
     stages: StagesConfig = StagesConfig()
-
-    # Set by the loader, not by users.
-    source_path: Path | None = Field(None, exclude=True)
-
-    def path(self, p: Path) -> Path:
-        """A path from the config, resolved against the config file's folder."""
-        if p.is_absolute() or self.source_path is None:
-            return p
-        return (self.source_path.parent / p).resolve()
 
     def resolved(self) -> dict[str, Any]:
         """The fully resolved configuration as plain JSON (what a release records)."""
@@ -258,7 +261,7 @@ class ActionsSource(Strict):
         return self
 
 
-class McapConvertConfig(Strict):
+class McapConvertConfig(FileConfig):
     """``focal-prep convert mcap CONFIG``: ROS 2 / Foxglove MCAP recordings -> LeRobot v3.0."""
 
     recordings: Path = Field(description="An .mcap file (one episode) or a folder of them.")
@@ -276,22 +279,10 @@ class McapConvertConfig(Strict):
     max_gap_s: float = Field(1.0, gt=0, description="a jump of the reference clock beyond this (or backwards) flags the recording")
     max_dropped_fraction: float = Field(0.2, ge=0, le=1, description="more dropped frames than this flags the recording")
     vcodec: str = Field("libsvtav1", description="video codec of the written dataset (lerobot's RGBEncoderConfig.vcodec, e.g. h264)")
-    source_path: Path | None = Field(None, exclude=True)
-
-    def path(self, p: Path) -> Path:
-        if p.is_absolute() or self.source_path is None:
-            return p
-        return (self.source_path.parent / p).resolve()
 
 
 def load_mcap_config(path: str | Path) -> McapConvertConfig:
-    path = Path(path).resolve()
-    raw = _read_yaml(path)
-    try:
-        cfg = McapConvertConfig.model_validate(raw)
-    except ValidationError as e:
-        raise ConfigError(_format_validation(path, e)) from None
-    return cfg.model_copy(update={"source_path": path})
+    return _load_file_config(path, McapConvertConfig)
 
 
 # ----------------------------------------------------------------------------- loading
@@ -317,16 +308,20 @@ def _read_yaml(path: Path) -> Any:
         raise ConfigError(f"{path}: not valid YAML: {e}") from None
 
 
-def load_run_config(path: str | Path) -> RunConfig:
+def _load_file_config(path: str | Path, model: type[FileConfig]):
     path = Path(path).resolve()
     raw = _read_yaml(path)
     if not isinstance(raw, dict):
         raise ConfigError(f"{path}: expected a mapping at the top level")
     try:
-        cfg = RunConfig.model_validate(raw)
+        cfg = model.model_validate(raw)
     except ValidationError as e:
         raise ConfigError(_format_validation(path, e)) from None
     return cfg.model_copy(update={"source_path": path})
+
+
+def load_run_config(path: str | Path) -> RunConfig:
+    return _load_file_config(path, RunConfig)
 
 
 def load_task_manifest(path: str | Path) -> TaskManifest:

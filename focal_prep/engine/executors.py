@@ -16,7 +16,7 @@ import traceback
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any, Callable
 
 from .. import __version__
 from ..atomic import commit_dir, make_tmp_dir, write_json_atomic
@@ -150,8 +150,3 @@ class LocalProcessExecutor(Executor):
 
 def make_executor(workers: int) -> Executor:
     return SerialExecutor() if workers <= 1 else LocalProcessExecutor(workers)
-
-
-def iter_chunks(items: list, n: int) -> Iterable[list]:
-    for i in range(0, len(items), n):
-        yield items[i : i + n]

@@ -137,3 +137,22 @@ def test_pool_size_and_config(demo_copy, monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)
     with pytest.raises(ConfigError, match=r"pip install 'focal-prep\[ray\]'"):
         RayExecutor()
+
+
+def test_geometry_and_motion_run_at_the_same_time_on_ray(ray_cluster, demo_copy):
+    """No stage barrier on Ray either: the two teacher stages' actor pools share the cluster.
+    (The timed stages declare half a CPU per actor so that both pools and a pool task fit in 2.)"""
+    from focal_prep.engine.ray_executor import RayExecutor
+    from focal_prep.engine.stage import Resources
+
+    from .test_streaming import TIMED
+
+    cfg = load_run_config(demo_copy())
+    assert run_plan(build_plan(cfg, until="masks"), progress=False).ok
+    plan = build_plan(cfg, until="pool")
+    small = Resources(cpus=0.5, gpus=1, memory_gb=0.5)
+    plan.specs = [s.model_copy(update={"impl": TIMED[s.name], "resources": small if s.name != "pool" else s.resources}) if s.name in TIMED else s for s in plan.specs]
+    report = run_plan(plan, RayExecutor(max_retries=0), progress=False)
+    assert report.ok, report.describe()
+    saw = {(r.stage, r.episode): r.summary["saw"] for r in report.results}
+    assert saw[("geometry", 0)] is True and saw[("motion", 1)] is True, saw

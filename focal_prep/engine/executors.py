@@ -1,23 +1,27 @@
 """Executors decide *how* units run; they know nothing about what a unit computes.
 
-An executor receives picklable ``UnitTask``s and calls ``execute_unit`` on each, in this
-process (``SerialExecutor``) or in local worker processes (``LocalProcessExecutor``). A Ray
-executor only has to ship the same tasks to ``execute_unit`` on remote workers, with each
-stage's declared resources (``StageSpec.resources``) as its per-task request.
+An executor receives picklable ``UnitTask``s as the runner finds them ready and calls
+``execute_unit`` on each: in this process (``SerialExecutor``), in local worker processes
+(``LocalProcessExecutor``) or on a Ray cluster (``ray_executor.RayExecutor``, with each
+stage's declared resources, ``StageSpec.resources``, as its request). The streaming protocol
+is the ``Executor`` base class.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import multiprocessing as mp
 import os
+import socket
 import time
 import traceback
+from collections import deque
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 from .. import __version__
 from ..atomic import commit_dir, make_tmp_dir, write_json_atomic
@@ -46,21 +50,25 @@ class UnitResult:
     message: str = ""
     seconds: float = 0.0
     summary: dict[str, Any] = field(default_factory=dict)
+    # a failure's kind: "input" (a FocalPrepError: bad input, the same on every attempt),
+    # "unexpected" (any other exception: worth a retry), "worker" (the worker died)
+    error_kind: str = ""
     # where it ran (never written to a record: records must not depend on the machine)
     worker: dict[str, Any] = field(default_factory=dict)
 
 
-def _worker_info() -> dict[str, Any]:
+def _worker_info(started: float) -> dict[str, Any]:
     from .models import BUILDS
 
-    return {"pid": os.getpid(), "cuda_visible_devices": os.environ.get("CUDA_VISIBLE_DEVICES"), "model_builds": dict(BUILDS)}
+    return {"pid": os.getpid(), "host": socket.gethostname(), "started": started,
+            "cuda_visible_devices": os.environ.get("CUDA_VISIBLE_DEVICES"), "model_builds": dict(BUILDS)}
 
 
 def execute_unit(task: UnitTask) -> UnitResult:
     """Run one unit into a private temporary folder, write its record, rename it into place."""
     ctx = task.context
     ep = ctx.episode.episode_index if ctx.episode else None
-    t0 = time.perf_counter()
+    t0, started = time.perf_counter(), time.time()
     tmp = make_tmp_dir(task.final_dir.parent, task.final_dir.name)
     ctx.out_dir = tmp
     ctx.fingerprint = task.fingerprint
@@ -92,16 +100,58 @@ def execute_unit(task: UnitTask) -> UnitResult:
         commit_dir(tmp, task.final_dir)
     except FocalPrepError as e:
         _rm(tmp)
-        return UnitResult(task.spec.name, task.unit, ep, "failed", str(e), time.perf_counter() - t0)
+        return UnitResult(task.spec.name, task.unit, ep, "failed", str(e), time.perf_counter() - t0, error_kind="input")
     except Exception as e:  # a bug, not bad input: keep the traceback for the report
         _rm(tmp)
         msg = f"{type(e).__name__}: {e}\n{traceback.format_exc(limit=6)}"
-        return UnitResult(task.spec.name, task.unit, ep, "failed", msg, time.perf_counter() - t0)
+        return UnitResult(task.spec.name, task.unit, ep, "failed", msg, time.perf_counter() - t0, error_kind="unexpected")
     except BaseException:
         _rm(tmp)
         raise
     status = "excluded" if excluded else "ok"
-    return UnitResult(task.spec.name, task.unit, ep, status, excluded or "", time.perf_counter() - t0, summary, _worker_info())
+    return UnitResult(task.spec.name, task.unit, ep, status, excluded or "", time.perf_counter() - t0, summary, worker=_worker_info(started))
+
+
+def unit_log_path(task: UnitTask) -> Path:
+    """``<output_root>/logs/<stage>/<unit>.log``: one file per unit, one header per attempt."""
+    cfg = task.context.config
+    return cfg.path(cfg.output_root) / "logs" / task.spec.name / f"{task.unit}.log"
+
+
+@contextlib.contextmanager
+def capture_unit_log(path: Path, header: str) -> Iterator[None]:
+    """Append every log record (INFO and up, any logger) made while the block runs to ``path``.
+    For worker processes: their records would otherwise be lost with the worker."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handler = logging.FileHandler(path, mode="a", encoding="utf-8")
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    handler.setLevel(logging.INFO)
+    root, ours = logging.getLogger(), logging.getLogger("focal_prep")
+    old_level = ours.level
+    if old_level == logging.NOTSET or old_level > logging.INFO:
+        ours.setLevel(logging.INFO)
+    root.addHandler(handler)
+    try:
+        handler.stream.write(f"--- {header}\n")
+        handler.flush()
+        yield
+    finally:
+        root.removeHandler(handler)
+        ours.setLevel(old_level)
+        handler.close()
+
+
+def run_unit_logged(task: UnitTask, attempt: int = 1) -> UnitResult:
+    """What a worker process runs: ``execute_unit`` with the unit's log kept in its file."""
+    header = f"{task.spec.name} {task.unit} attempt {attempt} on {socket.gethostname()} pid {os.getpid()} at {time.strftime('%Y-%m-%dT%H:%M:%S')}"
+    with capture_unit_log(unit_log_path(task), header):
+        res = execute_unit(task)
+        lg = logging.getLogger("focal_prep.unit")
+        if res.status == "failed":
+            lg.error("failed after %.2fs: %s", res.seconds, res.message)
+        else:
+            lg.info("%s in %.2fs%s", res.status, res.seconds, f": {res.message}" if res.message else "")
+    return res
 
 
 def _rm(path: Path) -> None:
@@ -111,16 +161,77 @@ def _rm(path: Path) -> None:
 
 
 class Executor:
-    def map(self, tasks: list[UnitTask], on_result: Callable[[UnitResult], None]) -> None:
+    """How units run. The runner streams units in as soon as they are ready:
+
+    - ``start(specs)``: the stages this run may submit (before the first ``submit``);
+    - ``free_slots(spec)``: how many more units of that stage may be submitted now (bounded
+      in-flight submission is the executor's rule, per stage or overall);
+    - ``submit(task)`` and ``poll(timeout)``: hand a unit over; collect finished ones (a unit
+      the executor retries internally is returned once, with its last attempt's result);
+    - ``stage_done(name)``: that stage will get no more units (free its workers);
+    - ``finish()`` at the end of a run, ``abort()`` on Ctrl-C or an error (stop now).
+    """
+
+    def start(self, specs: list[StageSpec]) -> None:
+        pass
+
+    def free_slots(self, spec: StageSpec) -> int:
         raise NotImplementedError
+
+    def submit(self, task: UnitTask) -> None:
+        raise NotImplementedError
+
+    def poll(self, timeout: float) -> list[UnitResult]:
+        raise NotImplementedError
+
+    def busy(self) -> bool:
+        """Units submitted whose results have not been returned yet."""
+        raise NotImplementedError
+
+    def stage_done(self, name: str) -> None:
+        pass
+
+    def finish(self) -> None:
+        pass
+
+    def abort(self) -> None:
+        self.finish()
+
+    def map(self, tasks: list[UnitTask], on_result: Callable[[UnitResult], None]) -> None:
+        """Run a fixed list of units (benchmarks, tests): the streaming calls in a loop."""
+        queue = deque(tasks)
+        self.start(list({t.spec.name: t.spec for t in tasks}.values()))
+        try:
+            while queue or self.busy():
+                while queue and self.free_slots(queue[0].spec) > 0:
+                    self.submit(queue.popleft())
+                for r in self.poll(1.0):
+                    on_result(r)
+        except BaseException:
+            self.abort()
+            raise
+        self.finish()
 
 
 class SerialExecutor(Executor):
     """Runs units one after another in this process (default; easiest to debug)."""
 
-    def map(self, tasks: list[UnitTask], on_result: Callable[[UnitResult], None]) -> None:
-        for t in tasks:
-            on_result(execute_unit(t))
+    def __init__(self) -> None:
+        self._next: UnitTask | None = None
+
+    def free_slots(self, spec: StageSpec) -> int:
+        return 0 if self._next is not None else 1
+
+    def submit(self, task: UnitTask) -> None:
+        assert self._next is None, "SerialExecutor runs one unit at a time"
+        self._next = task
+
+    def busy(self) -> bool:
+        return self._next is not None
+
+    def poll(self, timeout: float) -> list[UnitResult]:
+        task, self._next = self._next, None
+        return [execute_unit(task)] if task is not None else []
 
 
 def visible_gpus() -> list[str]:
@@ -150,17 +261,23 @@ def _worker_init(gpu_queue=None) -> None:
         cv2.setNumThreads(1)
     except Exception:
         pass
-    logging.basicConfig(level=logging.WARNING)
+    # warnings reach the console; INFO and up go to the unit's log file only (run_unit_logged)
+    console = logging.StreamHandler()
+    console.setLevel(logging.WARNING)
+    console.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+    logging.getLogger().addHandler(console)
 
 
 class LocalProcessExecutor(Executor):
     """Runs units in N local worker processes (spawned: safe with torch and OpenCV threads).
 
-    Workers live for the whole stage, so a model-backed stage builds its model once per worker.
-    At most ``2 * workers`` units are in flight (memory stays flat for any number of units).
-    A worker that dies (killed, out of memory) fails only the units it held: they are retried
-    once in a fresh pool before being reported. Ctrl-C cancels the queued units, stops the
-    workers and re-raises within seconds. Stages that declare GPUs get one GPU per worker.
+    One pool serves every stage of the run, so units of independent stages (geometry and
+    motion) run side by side and a model-backed stage builds its model once per worker. At
+    most ``2 * workers`` units are in flight. A worker that dies (killed, out of memory) fails
+    only the units it held: they are retried once in a fresh pool before being reported.
+    ``abort`` (Ctrl-C) cancels the queued units and stops the workers within seconds. When a
+    stage of the run declares GPUs, each worker gets one GPU. Each unit's log records go to
+    ``<output_root>/logs/<stage>/<unit>.log``.
     """
 
     def __init__(self, workers: int, max_in_flight: int | None = None, retries: int = 1) -> None:
@@ -169,62 +286,92 @@ class LocalProcessExecutor(Executor):
         self.workers = workers
         self.max_in_flight = max_in_flight or 2 * workers
         self.retries = retries
+        self._pin_gpus: bool | None = None
+        self._pool: ProcessPoolExecutor | None = None
+        self._pending: dict[Any, UnitTask] = {}
+        self._retry: deque[UnitTask] = deque()
+        self._attempts: dict[int, int] = {}
 
-    def _pool(self, tasks: list[UnitTask]) -> ProcessPoolExecutor:
+    def start(self, specs: list[StageSpec]) -> None:
+        self._pin_gpus = any(s.resources.gpus > 0 for s in specs)
+
+    def _new_pool(self) -> ProcessPoolExecutor:
         ctx = mp.get_context("spawn")
         gpu_queue = None
-        gpus = visible_gpus() if tasks[0].spec.resources.gpus > 0 else []
+        gpus = visible_gpus() if self._pin_gpus else []
         if gpus:  # worker i gets GPU i mod n (one teacher per GPU)
             gpu_queue = ctx.Manager().Queue()
             for i in range(self.workers * (self.retries + 2)):  # replacements after a death too
                 gpu_queue.put(gpus[i % len(gpus)])
         return ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx, initializer=_worker_init, initargs=(gpu_queue,))
 
-    def map(self, tasks: list[UnitTask], on_result: Callable[[UnitResult], None]) -> None:
-        if not tasks:
-            return
-        queue = list(reversed(tasks))  # pop() from the end keeps the plan's order
-        attempts: dict[int, int] = {}
-        pool = self._pool(tasks)
-        pending: dict[Any, UnitTask] = {}
+    def free_slots(self, spec: StageSpec) -> int:
+        return self.max_in_flight - len(self._pending) - len(self._retry)
+
+    def busy(self) -> bool:
+        return bool(self._pending or self._retry)
+
+    def submit(self, task: UnitTask) -> None:
+        if self._pin_gpus is None:  # used without start(): decide from the first unit
+            self._pin_gpus = task.spec.resources.gpus > 0
+        if self._pool is None:
+            self._pool = self._new_pool()
         try:
-            while queue or pending:
-                while queue and len(pending) < self.max_in_flight:
-                    t = queue.pop()
-                    try:
-                        pending[pool.submit(execute_unit, t)] = t
-                    except BrokenProcessPool:
-                        queue.append(t)
-                        break
-                if not pending:  # the pool broke before anything could be submitted
-                    pool.shutdown(wait=False, cancel_futures=True)
-                    pool = self._pool(tasks)
-                    continue
-                done, _ = wait(pending, return_when=FIRST_COMPLETED, timeout=1.0)
-                broken = False
-                for f in done:
-                    t = pending.pop(f)
-                    try:
-                        on_result(f.result())
-                    except BrokenProcessPool as e:  # a worker died: every unit it held failed
-                        broken = True
-                        n = attempts.get(id(t), 0)
-                        if n < self.retries:
-                            attempts[id(t)] = n + 1
-                            queue.append(t)
-                        else:
-                            ep = t.context.episode.episode_index if t.context.episode else None
-                            on_result(UnitResult(t.spec.name, t.unit, ep, "failed", f"worker died (tried {n + 1} times): {type(e).__name__}: {e}"))
-                if broken:
-                    for f, t in list(pending.items()):  # the others of the broken pool: retried too
-                        queue.append(t)
-                        pending.pop(f)
-                    pool.shutdown(wait=False, cancel_futures=True)
-                    pool = self._pool(tasks)
-        except BaseException:
-            _stop_pool(pool)
-            raise
-        pool.shutdown(wait=True)
+            self._pending[self._pool.submit(run_unit_logged, task, self._attempts.get(id(task), 0) + 1)] = task
+        except BrokenProcessPool:
+            self._retry.append(task)  # resubmitted to a fresh pool by poll()
+
+    def poll(self, timeout: float) -> list[UnitResult]:
+        if self._retry and not self._pending:
+            self._replace_pool()
+        while self._retry and self._pool is not None and not self._broken():
+            self.submit(self._retry.popleft())
+        if not self._pending:
+            return []
+        done, _ = wait(self._pending, return_when=FIRST_COMPLETED, timeout=timeout)
+        results: list[UnitResult] = []
+        broken = False
+        for f in done:
+            t = self._pending.pop(f)
+            try:
+                results.append(f.result())
+            except BrokenProcessPool as e:  # a worker died: every unit it held failed
+                broken = True
+                n = self._attempts.get(id(t), 0)
+                if n < self.retries:
+                    self._attempts[id(t)] = n + 1
+                    self._retry.append(t)
+                else:
+                    ep = t.context.episode.episode_index if t.context.episode else None
+                    results.append(UnitResult(t.spec.name, t.unit, ep, "failed", f"worker died (tried {n + 1} times): {type(e).__name__}: {e}", error_kind="worker"))
+        if broken:
+            for f, t in list(self._pending.items()):  # the others of the broken pool: retried too
+                self._retry.append(t)
+                self._pending.pop(f)
+            self._replace_pool()
+        return results
+
+    def _broken(self) -> bool:
+        return bool(getattr(self._pool, "_broken", False))
+
+    def _replace_pool(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+        self._pool = self._new_pool()
+
+    def finish(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+        self._pool = None
+        self._pending.clear()
+        self._retry.clear()
+
+    def abort(self) -> None:
+        if self._pool is not None:
+            _stop_pool(self._pool)
+        self._pool = None
+        self._pending.clear()
+        self._retry.clear()
 
 
 def _stop_pool(pool: ProcessPoolExecutor) -> None:

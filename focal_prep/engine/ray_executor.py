@@ -1,4 +1,4 @@
-"""Runs the units of a stage on a Ray cluster (``executor: {kind: ray}``).
+"""Runs a plan's units on a Ray cluster (``executor: {kind: ray}``).
 
 The planner, fingerprints and unit store are the project's own; Ray only moves picklable
 ``UnitTask``s to workers, which call the same ``execute_unit`` as the local executors (a
@@ -12,7 +12,8 @@ attempt that dies leaves no partial unit).
   ``engine.models.shared_model`` builds its teacher once. Ray sets ``CUDA_VISIBLE_DEVICES``
   for each actor, so ``worker_device()`` is ``cuda:0`` inside it. On a cluster without GPUs
   the actors request none (the reference teachers run on CPU).
-- At most ``2 x`` (pool size or task concurrency) units are in flight at once.
+- Units stream in as the runner finds them ready, from several stages at once; at most
+  ``2 x`` (pool size or task concurrency) units of a stage are in flight.
 - A unit whose worker died (``RayActorError``, ``WorkerCrashedError``, ``NodeDiedError``,
   lost objects) or that raised an unexpected exception is retried up to ``max_retries``
   times; a ``FocalPrepError`` (bad input: deterministic) is reported at once, like the local
@@ -30,24 +31,21 @@ import logging
 import math
 import os
 import socket
-import time
 import uuid
-from collections import deque
-from dataclasses import dataclass, replace
+from collections import defaultdict, deque
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Callable
 
 from ..errors import ConfigError
-from .executors import Executor, UnitResult, UnitTask, execute_unit
-from .stage import Resources
+from .executors import Executor, UnitResult, UnitTask, run_unit_logged
+from .stage import Resources, StageSpec
 from .store import RECORD
 
 log = logging.getLogger("focal_prep")
 
 RAY_EXTRA_HINT = "pip install 'focal-prep[ray]'"
 PROBE_DIR = ".focal-prep-probe"
-# execute_unit keeps a traceback only for unexpected exceptions (not for a FocalPrepError)
-_UNEXPECTED_MARK = "Traceback (most recent call last)"
 
 
 def import_ray():
@@ -62,39 +60,12 @@ def import_ray():
 # ----------------------------------------------------------------------------- worker side
 
 
-def unit_log_path(task: UnitTask) -> Path:
-    """``<output_root>/logs/<stage>/<unit>.log``."""
-    cfg = task.context.config
-    return cfg.path(cfg.output_root) / "logs" / task.spec.name / f"{task.unit}.log"
-
-
-@contextlib.contextmanager
-def capture_unit_log(path: Path, header: str) -> Iterator[None]:
-    """Append every log record (INFO and up) made while the block runs to ``path``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handler = logging.FileHandler(path, mode="a", encoding="utf-8")
-    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
-    handler.setLevel(logging.INFO)
-    root, ours = logging.getLogger(), logging.getLogger("focal_prep")
-    old_level = ours.level
-    if old_level == logging.NOTSET or old_level > logging.INFO:
-        ours.setLevel(logging.INFO)
-    root.addHandler(handler)
-    try:
-        handler.stream.write(f"--- {header}\n")
-        handler.flush()
-        yield
-    finally:
-        root.removeHandler(handler)
-        ours.setLevel(old_level)
-        handler.close()
-
-
 _THREADS_SET = False
 
 
-def run_unit_logged(task: UnitTask, attempt: int, cpus: float = 1) -> UnitResult:
-    """What a Ray worker runs: ``execute_unit`` with the unit's log captured to its file."""
+def run_unit_on_ray(task: UnitTask, attempt: int, cpus: float = 1) -> UnitResult:
+    """What a Ray worker runs: ``run_unit_logged`` (the unit's log kept in its file), with
+    OpenCV's threads matched to the CPUs Ray gave the worker."""
     global _THREADS_SET
     if not _THREADS_SET:
         _THREADS_SET = True
@@ -104,20 +75,14 @@ def run_unit_logged(task: UnitTask, attempt: int, cpus: float = 1) -> UnitResult
             cv2.setNumThreads(max(1, int(cpus)))
         except Exception:
             pass
-    header = f"{task.spec.name} {task.unit} attempt {attempt} on {socket.gethostname()} pid {os.getpid()} at {time.strftime('%Y-%m-%dT%H:%M:%S')}"
-    with capture_unit_log(unit_log_path(task), header):
-        res = execute_unit(task)
-        lg = logging.getLogger("focal_prep.unit")
-        if res.status == "failed":
-            lg.error("failed after %.2fs: %s", res.seconds, res.message)
-        else:
-            lg.info("%s in %.2fs%s", res.status, res.seconds, f": {res.message}" if res.message else "")
-    return res
+    return run_unit_logged(task, attempt)
 
 
 def run_unit_shared(task: UnitTask, episodes: list, attempt: int, cpus: float = 1) -> UnitResult:
-    """``run_unit_logged`` for a task sent without its episode list (shared in the object store)."""
-    return run_unit_logged(replace(task, context=replace(task.context, episodes=episodes)), attempt, cpus)
+    """``run_unit_on_ray`` for a task sent without its episode list (put in the object store)."""
+    if episodes:
+        task = replace(task, context=replace(task.context, episodes=episodes))
+    return run_unit_on_ray(task, attempt, cpus)
 
 
 class UnitActor:
@@ -221,12 +186,36 @@ class _Attempt:
     worker: Any = None  # the actor, for model-backed stages
 
 
+@dataclass
+class _Lane:
+    """How one stage's units run on Ray: tasks (CPU stages) or a pool of actors."""
+
+    spec: StageSpec
+    demand: dict[str, float]
+    use_actors: bool
+    run: Any  # the remote function, or the actor class
+    limit: int = 0  # tasks: units in flight at most
+    pool: list[Any] = field(default_factory=list)
+    load: dict[int, int] = field(default_factory=dict)
+    in_flight: int = 0
+    retry: deque[_Attempt] = field(default_factory=deque)
+
+
 _WORKER_DIED = ("RayActorError", "WorkerCrashedError", "NodeDiedError", "ObjectLostError", "LocalRayletDiedError", "OutOfMemoryError")
 _NOT_RETRIED = ("TaskUnschedulableError", "ActorUnschedulableError", "RuntimeEnvSetupError")
 
 
 class RayExecutor(Executor):
-    """Ship each stage's units to Ray; see the module docstring for the rules."""
+    """Ship units to Ray as they become ready; see the module docstring for the rules.
+
+    Units of several stages are in flight at once (geometry and motion side by side). Actor
+    pools share the cluster: each model-backed stage gets ``pool_size`` actors (default: its
+    share of what the cluster holds, split between the model-backed stages still running),
+    and a pool is only grown while one unit of every unfinished upstream stage still fits
+    beside it, so actors waiting for upstream units never starve those units of CPUs. A
+    finished stage's actors are killed, and the freed resources go to the stages still
+    running.
+    """
 
     def __init__(self, address: str = "auto", pool_size: int | None = None, max_retries: int = 2, probe: bool = True) -> None:
         self.address = address
@@ -237,6 +226,11 @@ class RayExecutor(Executor):
         self._ray = None
         self._started_ray = False
         self._probed: set[Path] = set()
+        self._specs: dict[str, StageSpec] = {}
+        self._active: set[str] = set()
+        self._lanes: dict[str, _Lane] = {}
+        self._in_flight: dict[Any, tuple[_Lane, _Attempt]] = {}
+        self._cluster_res: dict[str, float] = {}
 
     @classmethod
     def from_config(cls, cfg: Any, pool_size: int | None = None) -> "RayExecutor":
@@ -268,6 +262,7 @@ class RayExecutor(Executor):
 
     def close(self) -> None:
         """Disconnect (and stop a Ray this executor started)."""
+        self.finish()
         if self._ray is not None and self._started_ray:
             self._ray.shutdown()
         self._ray, self._started_ray = None, False
@@ -292,97 +287,198 @@ class RayExecutor(Executor):
         log.info("output root %s is shared by the driver and %d Ray node(s)", root, n, extra={"stage": "-", "episode": "-"})
         self._probed.add(root)
 
-    # -- running
+    # -- lanes and the cluster's resources
 
-    def map(self, tasks: list[UnitTask], on_result: Callable[[UnitResult], None]) -> None:
-        if not tasks:
-            return
+    def start(self, specs: list[StageSpec]) -> None:
+        """Connect, and check that one unit of every stage fits the cluster (a ConfigError
+        before any unit runs)."""
+        self.connect()
+        self._cluster_res = self._cluster()
+        self._specs = {s.name: s for s in specs}
+        self._active = set(self._specs)
+        for s in specs:
+            self._lane(s)
+
+    def _lane(self, spec: StageSpec) -> _Lane:
+        lane = self._lanes.get(spec.name)
+        if lane is not None:
+            return lane
         ray = self.connect()
-        cfg = tasks[0].context.config
-        self._check_root(cfg.path(cfg.output_root))
-        for spec_name in dict.fromkeys(t.spec.name for t in tasks):  # one stage per call in practice
-            self._run_stage([t for t in tasks if t.spec.name == spec_name], on_result, ray)
-
-    def _run_stage(self, tasks: list[UnitTask], on_result: Callable[[UnitResult], None], ray) -> None:
-        spec = tasks[0].spec
-        cluster = self._cluster()
+        if not self._cluster_res:
+            self._cluster_res = self._cluster()
+        self._specs.setdefault(spec.name, spec)
+        self._active.add(spec.name)
+        cluster = self._cluster_res
         demand = actor_demand(spec.resources, cluster.get("GPU", 0) > 0)
         if spec.resources.gpus > 0 and "GPU" not in demand:
             log.warning("stage %s declares %g GPU(s) per worker but the Ray cluster has none: its workers run on CPU", spec.name, spec.resources.gpus, extra={"stage": spec.name, "episode": "-"})
         opts = {"num_cpus": demand["CPU"], "num_gpus": demand.get("GPU", 0), "memory": int(demand["memory"])}
-        # the episode list is the same for every unit: put it in the object store once
-        shared = tasks[0].context.episodes
-        episodes_ref = ray.put(shared)
-        slim = [replace(t, context=replace(t.context, episodes=[])) if t.context.episodes == shared else t for t in tasks]
-        use_actors = spec.resources.gpus > 0
-        if use_actors:
-            size = min(pool_size_for(spec.name, demand, cluster, self.pool_size), len(tasks))
-            actor_cls = ray.remote(UnitActor).options(max_restarts=0, **opts)
-            pool = [actor_cls.remote(demand["CPU"]) for _ in range(size)]
-            per_worker = 2
-            limit = per_worker * size
+        if spec.resources.gpus > 0:
+            pool_size_for(spec.name, demand, cluster, self.pool_size)  # a ConfigError if it can never fit
+            lane = _Lane(spec, demand, True, ray.remote(UnitActor).options(max_restarts=0, **opts))
         else:
-            fn = ray.remote(run_unit_shared).options(max_retries=0, **opts)
-            limit = 2 * pool_size_for(spec.name, demand, cluster, None)  # a ConfigError if not even one task fits
-        queue = deque(_Attempt(t, 1) for t in slim)
-        in_flight: dict[Any, _Attempt] = {}
-        load: dict[int, int] = {}
+            fits = pool_size_for(spec.name, demand, cluster, None)
+            lane = _Lane(spec, demand, False, ray.remote(run_unit_shared).options(max_retries=0, **opts), limit=2 * fits)
+        self._lanes[spec.name] = lane
+        return lane
 
-        def submit(a: _Attempt) -> None:
-            if use_actors:
-                a.worker = min(pool, key=lambda w: load.get(id(w), 0))
-                load[id(a.worker)] = load.get(id(a.worker), 0) + 1
-                ref = a.worker.run.remote(a.task, episodes_ref if not a.task.context.episodes else a.task.context.episodes, a.number)
-            else:
-                ref = fn.remote(a.task, episodes_ref if not a.task.context.episodes else a.task.context.episodes, a.number, demand["CPU"])
-            in_flight[ref] = a
+    def _committed(self) -> dict[str, float]:
+        """What the live actors of every lane hold."""
+        out: dict[str, float] = defaultdict(float)
+        for lane in self._lanes.values():
+            for k, v in lane.demand.items():
+                out[k] += v * len(lane.pool)
+        return out
 
+    def _ancestors(self, name: str) -> set[str]:
+        seen: set[str] = set()
+        todo = list(self._specs[name].needs) if name in self._specs else []
+        while todo:
+            n = todo.pop()
+            if n not in seen and n in self._specs:
+                seen.add(n)
+                todo.extend(self._specs[n].needs)
+        return seen
+
+    def _reserve(self, name: str) -> dict[str, float]:
+        """Room kept free for one unit of any unfinished upstream stage that holds no actors."""
+        out: dict[str, float] = defaultdict(float)
+        for n in self._ancestors(name) & self._active:
+            lane = self._lanes.get(n)
+            if lane is None or (lane.use_actors and lane.pool):
+                continue
+            for k, v in lane.demand.items():
+                out[k] = max(out[k], v)
+        return out
+
+    def _target(self, lane: _Lane) -> int:
+        if self.pool_size is not None:
+            return self.pool_size
+        sharing = max(1, sum(1 for n in self._active if self._lanes.get(n) is not None and self._lanes[n].use_actors))
+        return max(1, fitting_count(lane.demand, self._cluster_res) // sharing)
+
+    def _grow(self, lane: _Lane) -> None:
+        if not lane.use_actors or lane.spec.name not in self._active:
+            return
+        while len(lane.pool) < self._target(lane):
+            committed, reserve = self._committed(), self._reserve(lane.spec.name)
+            if any(committed[k] + reserve[k] + v > self._cluster_res.get(k, 0.0) + 1e-9 for k, v in lane.demand.items()):
+                return
+            lane.pool.append(lane.run.remote(lane.demand["CPU"]))
+
+    def _kill_pool(self, lane: _Lane) -> None:
+        for w in lane.pool:
+            with contextlib.suppress(Exception):
+                self._ray.kill(w, no_restart=True)
+        lane.pool.clear()
+        lane.load.clear()
+
+    # -- the streaming protocol
+
+    def free_slots(self, spec: StageSpec) -> int:
+        lane = self._lane(spec)
+        if lane.use_actors:
+            self._grow(lane)
+            return 2 * len(lane.pool) - lane.in_flight - len(lane.retry)
+        return lane.limit - lane.in_flight - len(lane.retry)
+
+    def busy(self) -> bool:
+        return bool(self._in_flight) or any(lane.retry for lane in self._lanes.values())
+
+    def submit(self, task: UnitTask) -> None:
+        lane = self._lane(task.spec)
+        cfg = task.context.config
+        self._check_root(cfg.path(cfg.output_root))
+        self._send(lane, _Attempt(task, 1))
+
+    def _send(self, lane: _Lane, a: _Attempt) -> None:
+        ray = self._ray
+        # the episode list (dataset units only) goes through the object store, not the call
+        episodes = ray.put(a.task.context.episodes) if a.task.context.episodes else []
+        task = replace(a.task, context=replace(a.task.context, episodes=[])) if a.task.context.episodes else a.task
+        if lane.use_actors:
+            a.worker = min(lane.pool, key=lambda w: lane.load.get(id(w), 0))
+            lane.load[id(a.worker)] = lane.load.get(id(a.worker), 0) + 1
+            ref = a.worker.run.remote(task, episodes, a.number)
+        else:
+            ref = lane.run.remote(task, episodes, a.number, lane.demand["CPU"])
+        lane.in_flight += 1
+        self._in_flight[ref] = (lane, a)
+
+    def poll(self, timeout: float) -> list[UnitResult]:
+        ray = self._ray
+        for lane in self._lanes.values():  # retries first (their slots were freed by the failure)
+            while lane.retry and (not lane.use_actors or lane.pool):
+                self._send(lane, lane.retry.popleft())
+        if not self._in_flight:
+            return []
+        refs = list(self._in_flight)
+        done, rest = ray.wait(refs, num_returns=1, timeout=timeout)
+        if done and rest:
+            more, _ = ray.wait(rest, num_returns=len(rest), timeout=0)
+            done += more
+        results = []
+        for ref in done:
+            lane, a = self._in_flight.pop(ref)
+            lane.in_flight -= 1
+            res = self._settle(lane, a, ref)
+            if res is not None:
+                results.append(res)
+        return results
+
+    def _settle(self, lane: _Lane, a: _Attempt, ref: Any) -> UnitResult | None:
+        """The unit's result, or None when it is retried."""
+        ray = self._ray
+        if lane.use_actors:
+            lane.load[id(a.worker)] = lane.load.get(id(a.worker), 1) - 1
         try:
-            while queue or in_flight:
-                while queue and len(in_flight) < limit:
-                    submit(queue.popleft())
-                done, _ = ray.wait(list(in_flight), num_returns=1)
-                a = in_flight.pop(done[0])
-                if use_actors:
-                    load[id(a.worker)] -= 1
-                try:
-                    res: UnitResult = ray.get(done[0])
-                    retriable = res.status == "failed" and _UNEXPECTED_MARK in res.message
-                    reason = res.message
-                except ray.exceptions.RayError as e:
-                    name = type(e).__name__
-                    kinds = {c.__name__ for c in type(e).__mro__}
-                    died = bool(kinds & set(_WORKER_DIED))
-                    retriable = not (kinds & set(_NOT_RETRIED))
-                    reason = f"worker died: {name}: {str(e).splitlines()[0] if str(e) else ''}" if died else f"{name}: {e}"
-                    res = _committed(a.task) or _failed(a.task, reason)
-                    if died and use_actors and a.worker in pool:
-                        pool[pool.index(a.worker)] = self._replace_actor(ray, a.worker, actor_cls, demand["CPU"])
-                    if res.status == "ok":
-                        retriable = False
-                        log.warning("%s %s: %s after its output was committed; kept", a.task.spec.name, a.task.unit, reason, extra=_extra(a.task))
-                if res.status == "failed" and retriable and a.number <= self.max_retries:
-                    log.warning("%s %s attempt %d failed, retrying: %s", a.task.spec.name, a.task.unit, a.number, reason.splitlines()[0], extra=_extra(a.task))
-                    _clean_attempt_leftovers(a.task)
-                    queue.append(_Attempt(a.task, a.number + 1))
-                    continue
-                if res.status == "failed" and a.number > 1:
-                    res = replace(res, message=f"{reason} (gave up after {a.number} attempts)")
-                on_result(res)
-        finally:
-            for ref in in_flight:
+            res: UnitResult = ray.get(ref)
+            retriable = res.status == "failed" and res.error_kind == "unexpected"
+            reason = res.message
+        except ray.exceptions.RayError as e:
+            name = type(e).__name__
+            kinds = {c.__name__ for c in type(e).__mro__}
+            died = bool(kinds & set(_WORKER_DIED))
+            retriable = not (kinds & set(_NOT_RETRIED))
+            reason = f"worker died: {name}: {str(e).splitlines()[0] if str(e) else ''}" if died else f"{name}: {e}"
+            res = _committed(a.task) or _failed(a.task, reason)
+            if died and lane.use_actors and a.worker in lane.pool:
                 with contextlib.suppress(Exception):
-                    ray.cancel(ref, force=True)
-            if use_actors:
-                for w in pool:
-                    with contextlib.suppress(Exception):
-                        ray.kill(w, no_restart=True)
+                    ray.kill(a.worker, no_restart=True)
+                lane.pool.remove(a.worker)
+                lane.load.pop(id(a.worker), None)
+                self._grow(lane)  # a fresh actor in its place
+            if res.status == "ok":
+                retriable = False
+                log.warning("%s %s: %s after its output was committed; kept", a.task.spec.name, a.task.unit, reason, extra=_extra(a.task))
+        if res.status == "failed" and retriable and a.number <= self.max_retries:
+            log.warning("%s %s attempt %d failed, retrying: %s", a.task.spec.name, a.task.unit, a.number, reason.splitlines()[0], extra=_extra(a.task))
+            _clean_attempt_leftovers(a.task)
+            lane.retry.append(_Attempt(a.task, a.number + 1))
+            return None
+        if res.status == "failed" and a.number > 1:
+            res = replace(res, message=f"{reason} (gave up after {a.number} attempts)")
+        return res
 
-    @staticmethod
-    def _replace_actor(ray, dead, actor_cls, cpus: float):
-        with contextlib.suppress(Exception):
-            ray.kill(dead, no_restart=True)
-        return actor_cls.remote(cpus)
+    def stage_done(self, name: str) -> None:
+        """No more units of this stage: its actors go, their resources to the others."""
+        self._active.discard(name)
+        lane = self._lanes.get(name)
+        if lane is not None and lane.use_actors and self._ray is not None:
+            self._kill_pool(lane)
+
+    def finish(self) -> None:
+        if self._ray is not None:
+            for ref in self._in_flight:
+                with contextlib.suppress(Exception):
+                    self._ray.cancel(ref, force=True)
+            for lane in self._lanes.values():
+                if lane.use_actors:
+                    self._kill_pool(lane)
+        self._in_flight.clear()
+        self._lanes.clear()
+        self._active.clear()
+        self._cluster_res = {}
 
 
 def _extra(task: UnitTask) -> dict[str, Any]:
@@ -392,7 +488,7 @@ def _extra(task: UnitTask) -> dict[str, Any]:
 
 def _failed(task: UnitTask, message: str) -> UnitResult:
     ep = task.context.episode.episode_index if task.context.episode else None
-    return UnitResult(task.spec.name, task.unit, ep, "failed", message)
+    return UnitResult(task.spec.name, task.unit, ep, "failed", message, error_kind="worker")
 
 
 def _committed(task: UnitTask) -> UnitResult | None:

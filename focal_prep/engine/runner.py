@@ -1,9 +1,11 @@
-"""Runs a plan stage by stage, with an executor, and reports what failed or was excluded."""
+"""Runs a plan with an executor, each unit as soon as its upstream units are done, and
+reports what ran, what was cached, failed, blocked or excluded."""
 
 from __future__ import annotations
 
 import logging
 import time
+from collections import defaultdict, deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -57,90 +59,252 @@ class RunReport:
         return "\n".join(lines)
 
 
+Key = tuple  # (stage, episode index or None for a dataset unit)
+
+
 def run_plan(plan: Plan, executor: Executor | None = None, progress: bool = True, wait_poll_s: float = 0.5) -> RunReport:
-    """Run the plan's units stage by stage. Each unit to run is claimed first: a unit that
-    another live run on the same output root is computing is waited for, not computed again."""
+    """Run the plan's units, each as soon as the units it reads are done (no stage barrier:
+    geometry and motion of one episode run side by side, and an episode's pool unit starts
+    while other episodes are still in their teachers). Each unit to run is claimed first: a
+    unit that another live run on the same output root is computing is waited for, not
+    computed again. Which units run depends only on the plan; the order they finish in
+    changes no byte of any output."""
     executor = executor or make_executor(1)
     assert plan.store is not None
-    store = plan.store
-    report = RunReport()
-    failed_eps: dict[int, str] = {}
-    done_dirs: dict[str, dict[int | None, Any]] = {}
-    fps: dict[str, dict[int | None, str]] = {}
-    ep_info = plan.episode_info
-    held: set[tuple[str, str, str]] = set()
+    sched = _Scheduler(plan, executor, progress, wait_poll_s)
     try:
-        for name in plan.selected:
-            spec = plan.spec(name)
-            n_cleaned = store.clean_temporaries(name)
+        sched.run()
+    except BaseException:
+        executor.abort()
+        raise
+    finally:
+        sched.release_claims()
+    executor.finish()
+    return sched.report
+
+
+class _Scheduler:
+    """The dependency bookkeeping of one run: which units wait for which, which are ready."""
+
+    def __init__(self, plan: Plan, executor: Executor, progress: bool, wait_poll_s: float) -> None:
+        self.plan, self.executor, self.store = plan, executor, plan.store
+        self.report = RunReport()
+        self.poll_s = wait_poll_s
+        self.specs = {n: plan.spec(n) for n in plan.selected}
+        self.units: dict[Key, Any] = {(n, u.episode): u for n in plan.selected for u in plan.units[n]}
+        self.state: dict[Key, str] = {}
+        self.missing: dict[Key, int] = {}  # unresolved upstream units per unit
+        self.dependents: dict[Key, list[Key]] = defaultdict(list)
+        self.ready: dict[str, deque[Key]] = {n: deque() for n in plan.selected}
+        self.left: dict[str, int] = {n: 0 for n in plan.selected}  # units not yet resolved
+        self.waiting: dict[Key, dict] = {}  # units another run holds -> its holder
+        self.held: set[Key] = set()
+        self.done_dirs: dict[str, dict[int | None, Any]] = {n: {} for n in plan.selected}
+        self.fps: dict[str, dict[int | None, str]] = {n: {u.episode: u.fingerprint for u in plan.units[n]} for n in plan.selected}
+        self.failed_eps: dict[int, str] = {}
+        self.began: dict[str, float] = {}
+        self.ep_info = plan.episode_info
+        self.report.seconds_per_stage = {n: 0.0 for n in plan.selected}
+        self.report.cached = {n: 0 for n in plan.selected}
+        self.to_run = sum(1 for u in self.units.values() if u.status == "run")
+        self.bar = tqdm(total=self.to_run, desc="units", unit="unit", disable=not progress or not self.to_run, leave=False)
+        self.t0 = time.perf_counter()
+
+    # -- setup
+
+    def _upstream(self, name: str, ep: int | None) -> list[Key]:
+        keys: list[Key] = []
+        for n in self.specs[name].needs:
+            if self.specs[n].unit == "dataset":
+                keys.append((n, None))
+            elif ep is not None:
+                keys.append((n, ep))
+            else:  # a dataset unit reads every episode's unit
+                keys.extend((n, u.episode) for u in self.plan.units[n])
+        return keys
+
+    def run(self) -> None:
+        for name in self.plan.selected:
+            n_cleaned = self.store.clean_temporaries(name)
             if n_cleaned:
                 log.info("%s: removed %d temporary folders left by an interrupted run", name, n_cleaned, extra={"stage": name, "episode": "-"})
-            t0 = time.perf_counter()
-            done_dirs[name], fps[name] = {}, {}
-            tasks: list[UnitTask] = []
-            waiting: list[tuple[Any, dict]] = []
-            report.cached[name] = 0
-            for u in plan.units[name]:
-                final = store.unit_dir(name, u.unit, u.fingerprint)
-                fps[name][u.episode] = u.fingerprint
-                if u.episode is not None and u.episode in report.excluded:
-                    u.status = "excluded"
-                if u.status == "excluded":
-                    report.excluded.setdefault(u.episode, u.reason)  # type: ignore[arg-type]
-                    continue
-                if u.status == "skipped":
-                    continue
-                if u.status == "cached":
-                    report.cached[name] += 1
-                    done_dirs[name][u.episode] = final
-                    continue
-                if u.episode is not None and u.episode in failed_eps:
-                    report.blocked.append((name, u.unit, f"upstream failed: {failed_eps[u.episode]}"))
-                    continue
-                missing = [n for n in spec.needs if _upstream_missing(plan, done_dirs, n, u.episode, report.excluded)]
-                if missing:
-                    report.blocked.append((name, u.unit, f"upstream {', '.join(missing)} did not complete"))
-                    continue
-                if store.load_record(name, u.unit, u.fingerprint) is not None and u.reason != "--force":
-                    report.cached[name] += 1  # another run finished it after we planned
-                    done_dirs[name][u.episode] = final
-                    continue
-                holder = store.claim(name, u.unit, u.fingerprint)
-                if holder is not None:
-                    waiting.append((u, holder))
-                    continue
-                held.add((name, u.unit, u.fingerprint))
-                tasks.append(_task(plan, spec, u, final, ep_info, done_dirs, fps, report))
+        self.executor.start([self.specs[n] for n in self.plan.selected if any(u.status == "run" for u in self.plan.units[n])])
+        resolved: list[tuple[Key, str]] = []
+        for key, u in self.units.items():
+            self.left[key[0]] += 1
+            if u.status in ("cached", "excluded", "skipped"):
+                resolved.append((key, u.status))
+                continue
+            self.state[key] = "pending"
+            ups = [k for k in self._upstream(*key) if k in self.units]
+            self.missing[key] = len(ups)
+            for k in ups:
+                self.dependents[k].append(key)
+            if not ups:
+                self._make_ready(key)
+        for key, status in resolved:
+            u = self.units[key]
+            if status == "cached":
+                self._resolve(key, "done", cached=True)
+            elif status == "excluded":
+                self.report.excluded.setdefault(key[1], u.reason)
+                self._resolve(key, "excluded", reason=u.reason)
+            else:
+                self._resolve(key, "skipped", reason=u.reason)
+        self._loop()
+        self.bar.close()
 
-            bar = tqdm(total=len(tasks), desc=name, unit="unit", disable=not progress or not tasks, leave=False)
+    # -- the loop
 
-            def on_result(r: UnitResult, _name: str = name) -> None:
-                report.results.append(r)
-                bar.update(1)
-                fp = fps[_name][r.episode]
-                store.release_claim(_name, r.unit, fp)
-                held.discard((_name, r.unit, fp))
-                extra = {"stage": r.stage, "episode": r.episode if r.episode is not None else "-"}
-                if r.status == "ok":
-                    done_dirs[_name][r.episode] = store.unit_dir(_name, r.unit, fp)
-                    log.debug("done in %.2fs", r.seconds, extra=extra)
-                elif r.status == "excluded":
-                    report.excluded[r.episode] = r.message  # type: ignore[index]
-                    log.warning("episode excluded: %s", r.message, extra=extra)
-                else:
-                    if r.episode is not None:
-                        failed_eps[r.episode] = f"{r.stage}: {r.message.splitlines()[0]}"
-                    log.error("failed: %s", r.message, extra=extra)
+    def _loop(self) -> None:
+        last_check = last_note = time.monotonic()
+        while True:
+            self._submit_ready()
+            if not self.executor.busy() and not self.waiting and not any(self.ready.values()):
+                break
+            if self.executor.busy():
+                for r in self.executor.poll(self.poll_s if self.waiting else 1.0):
+                    self._on_result(r)
+            else:
+                time.sleep(self.poll_s)
+            if self.waiting and time.monotonic() - last_check >= self.poll_s:
+                last_check = time.monotonic()
+                self._check_waiting()
+                if self.waiting and time.monotonic() - last_note > 30:
+                    log.warning("still waiting for %d units of another run", len(self.waiting), extra={"stage": "-", "episode": "-"})
+                    last_note = time.monotonic()
+        stuck = [k for k, s in self.state.items() if s == "pending"]
+        assert not stuck, f"units never became ready: {stuck[:5]}"  # a bug in the bookkeeping
 
-            executor.map(tasks, on_result)
-            bar.close()
-            if waiting:
-                _wait_for_others(plan, spec, waiting, executor, on_result, ep_info, done_dirs, fps, report, held, wait_poll_s)
-            report.seconds_per_stage[name] = time.perf_counter() - t0
-    finally:
-        for stage, unit, fp in held:  # interrupted: give our claims back
-            store.release_claim(stage, unit, fp)
-    return report
+    def _submit_ready(self) -> None:
+        """Hand ready units to the executor while it has room, one stage after another in
+        turn, so that independent stages progress together."""
+        progressed = True
+        while progressed:
+            progressed = False
+            for name in self.plan.selected:
+                q = self.ready[name]
+                if q and self.executor.free_slots(self.specs[name]) > 0:
+                    self._start(q.popleft())
+                    progressed = True
+
+    def _start(self, key: Key) -> None:
+        name, ep = key
+        u = self.units[key]
+        if ep is not None and ep in self.failed_eps:  # the episode failed elsewhere: don't spend on it
+            self._block(key, f"upstream failed: {self.failed_eps[ep]}")
+            return
+        if ep is not None and ep in self.report.excluded:
+            self._resolve(key, "excluded", reason=f"excluded upstream: {self.report.excluded[ep]}")
+            return
+        rec = self.store.load_record(name, u.unit, u.fingerprint)
+        if rec is not None and u.reason != "--force":  # another run finished it after we planned
+            self._from_record(key, rec)
+            return
+        holder = self.store.claim(name, u.unit, u.fingerprint)
+        if holder is not None:
+            if not self.waiting:
+                log.warning("%s %s: waiting for another run that is computing it (pid %s on %s)", name, u.unit, holder.get("pid"), holder.get("host"), extra={"stage": name, "episode": "-"})
+            self.waiting[key] = holder
+            self.state[key] = "waiting"
+            return
+        self.held.add(key)
+        self.state[key] = "running"
+        self.began.setdefault(name, time.perf_counter())
+        self.executor.submit(_task(self.plan, self.specs[name], u, self.store.unit_dir(name, u.unit, u.fingerprint), self.ep_info, self.done_dirs, self.fps, self.report))
+
+    def _check_waiting(self) -> None:
+        """Units another run holds: taken over when its claim is gone (that run failed or
+        died), read when it has committed them."""
+        for key in list(self.waiting):
+            name, _ = key
+            u = self.units[key]
+            rec = self.store.load_record(name, u.unit, u.fingerprint)
+            if rec is not None:
+                del self.waiting[key]
+                self._from_record(key, rec)
+            elif self.store.claim_holder(name, u.unit, u.fingerprint) is None:
+                del self.waiting[key]
+                self.state[key] = "ready"
+                self.ready[name].appendleft(key)
+
+    def _from_record(self, key: Key, rec: dict) -> None:
+        if rec.get("excluded"):
+            self.report.excluded[key[1]] = rec["excluded"]
+            self._resolve(key, "excluded", reason=rec["excluded"], cached=True)
+        else:
+            self._resolve(key, "done", cached=True)
+
+    def _on_result(self, r: UnitResult) -> None:
+        key = (r.stage, r.episode)
+        self.report.results.append(r)
+        self.bar.update(1)
+        u = self.units[key]
+        self.store.release_claim(r.stage, u.unit, u.fingerprint)
+        self.held.discard(key)
+        extra = {"stage": r.stage, "episode": r.episode if r.episode is not None else "-"}
+        if r.status == "ok":
+            log.debug("done in %.2fs", r.seconds, extra=extra)
+            self._resolve(key, "done")
+        elif r.status == "excluded":
+            self.report.excluded[r.episode] = r.message  # type: ignore[index]
+            log.warning("episode excluded: %s", r.message, extra=extra)
+            self._resolve(key, "excluded", reason=r.message)
+        else:
+            if r.episode is not None:
+                self.failed_eps.setdefault(r.episode, f"{r.stage}: {r.message.splitlines()[0]}")
+            log.error("failed: %s", r.message, extra=extra)
+            self._resolve(key, "failed", reason=r.message)
+
+    # -- resolution
+
+    def _make_ready(self, key: Key) -> None:
+        self.state[key] = "ready"
+        self.ready[key[0]].append(key)
+
+    def _block(self, key: Key, why: str) -> None:
+        self.report.blocked.append((key[0], self.units[key].unit, why))
+        self._resolve(key, "blocked", reason=why)
+        # (its dependents are blocked for the same reason, see _resolve)
+
+    def _resolve(self, key: Key, outcome: str, reason: str = "", cached: bool = False) -> None:
+        """A unit is settled: done (now or from the cache), excluded, failed, blocked or
+        skipped. Its dependents learn of it: done or excluded counts as their upstream being
+        complete (a dataset unit leaves excluded episodes out; an episode unit of an excluded
+        episode is excluded too), anything else blocks them."""
+        name, ep = key
+        self.state[key] = outcome
+        if outcome == "done":
+            self.done_dirs[name][ep] = self.store.unit_dir(name, self.units[key].unit, self.units[key].fingerprint)
+            if cached:
+                self.report.cached[name] += 1
+        self.left[name] -= 1
+        if self.left[name] == 0:
+            if name in self.began:
+                self.report.seconds_per_stage[name] = time.perf_counter() - self.began[name]
+            self.executor.stage_done(name)
+        for d in self.dependents.pop(key, []):
+            if self.state.get(d) != "pending":
+                continue
+            if outcome == "done" or (outcome == "excluded" and d[1] is None):
+                self.missing[d] -= 1
+                if self.missing[d] == 0:
+                    self._make_ready(d)
+            elif outcome == "excluded":
+                self.report.excluded.setdefault(ep, reason)  # type: ignore[arg-type]
+                self._resolve(d, "excluded", reason=f"excluded upstream: {reason}")
+            elif outcome == "failed" and d[1] is not None:
+                self._block(d, f"upstream failed: {self.failed_eps.get(ep, name)}")  # type: ignore[arg-type]
+            elif outcome == "blocked" and d[1] is not None:
+                self._block(d, reason)
+            else:
+                self._block(d, f"upstream {name} did not complete")
+
+    def release_claims(self) -> None:
+        for key in self.held:  # interrupted: give our claims back
+            u = self.units[key]
+            self.store.release_claim(key[0], u.unit, u.fingerprint)
+        self.held.clear()
 
 
 def _task(plan: Plan, spec, u, final, ep_info, done_dirs, fps, report) -> UnitTask:
@@ -162,48 +326,3 @@ def _task(plan: Plan, spec, u, final, ep_info, done_dirs, fps, report) -> UnitTa
         excluded={} if episode_unit else dict(report.excluded),
     )
     return UnitTask(spec, u.unit, u.fingerprint, u.inputs, final, ctx, plan.config.on_bad_episode == "exclude")
-
-
-def _wait_for_others(plan, spec, waiting, executor, on_result, ep_info, done_dirs, fps, report, held, poll_s: float) -> None:
-    """Units another run holds: wait until each is committed (then it is ours to read), or its
-    claim vanishes without a result (that run failed or died: we compute it)."""
-    store = plan.store
-    name = spec.name
-    holders = sorted({f"pid {h.get('pid')} on {h.get('host')}" for _, h in waiting})
-    log.warning("%s: waiting for %d units that another run is computing (%s)", name, len(waiting), ", ".join(holders), extra={"stage": name, "episode": "-"})
-    last_note = time.monotonic()
-    todo = list(waiting)
-    while todo:
-        still, mine = [], []
-        for u, h in todo:
-            final = store.unit_dir(name, u.unit, u.fingerprint)
-            rec = store.load_record(name, u.unit, u.fingerprint)
-            if rec is not None:
-                if rec.get("excluded"):
-                    report.excluded[u.episode] = rec["excluded"]
-                else:
-                    done_dirs[name][u.episode] = final
-                report.cached[name] += 1
-                continue
-            if store.claim(name, u.unit, u.fingerprint) is None:  # its holder is gone: ours now
-                held.add((name, u.unit, u.fingerprint))
-                mine.append(_task(plan, spec, u, final, ep_info, done_dirs, fps, report))
-                continue
-            still.append((u, h))
-        if mine:
-            executor.map(mine, on_result)
-        todo = still
-        if todo:
-            if time.monotonic() - last_note > 30:
-                log.warning("%s: still waiting for %d units of another run", name, len(todo), extra={"stage": name, "episode": "-"})
-                last_note = time.monotonic()
-            time.sleep(poll_s)
-
-
-def _upstream_missing(plan: Plan, done_dirs: dict, stage: str, episode: int | None, excluded: dict[int, str]) -> bool:
-    if plan.spec(stage).unit == "dataset":
-        return None not in done_dirs.get(stage, {})
-    if episode is not None:
-        return episode not in done_dirs.get(stage, {})
-    # dataset unit over episode units: every non-excluded episode must be done
-    return any(u.episode not in excluded and u.episode not in done_dirs.get(stage, {}) for u in plan.units[stage])

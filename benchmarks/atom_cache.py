@@ -44,11 +44,11 @@ def demo() -> None:
     raw["output_root"] = str(tmp / "out")
     gt_src = ROOT / "demo/robosuite/ground_truth.json"
     shutil.copy(gt_src, tmp / "gt.json")
-    raw["stages"]["annotate"]["manual"]["path"] = str(tmp / "gt.json")
+    raw["stages"]["annotate"]["path"] = str(tmp / "gt.json")
     for k in ("dataset",):
         raw[k]["root"] = str((ROOT / "manifests/demo" / raw[k]["root"]).resolve())
     raw["tasks"] = str((ROOT / "manifests/demo" / raw["tasks"]).resolve())
-    raw["stages"]["masks"]["sim"]["sidecar"] = str((ROOT / "manifests/demo" / raw["stages"]["masks"]["sim"]["sidecar"]).resolve())
+    raw["stages"]["masks"]["sidecar"] = str((ROOT / "manifests/demo" / raw["stages"]["masks"]["sidecar"]).resolve())
     cfg_path = tmp / "run.yaml"
     cfg_path.write_text(yaml.safe_dump(raw))
     cfg = load_run_config(cfg_path)

@@ -55,7 +55,7 @@ def main() -> None:
 
         src = open_source(cfg.path(cfg.dataset.root))
         tasks = TaskManifest.model_validate(yaml.safe_load(cfg.path(cfg.tasks).read_text()))
-        gt = json.loads(cfg.path(cfg.stages.annotate.manual.path).read_text())["episodes"]
+        gt = json.loads(cfg.path(cfg.stages.annotate.path).read_text())["episodes"]
         ann = GripperEventsAnnotator(GripperEventsParams())
         errs = []
         for ep in src.episodes():

@@ -41,7 +41,7 @@ def child(n: int) -> None:
           "episodes": {str(e): [{"start": 0, "description": "pick up the bowl"}, {"start": 50 + e % 40, "description": "place the bowl on the plate"}] for e in range(n)}}
     (tmp / "gt.json").write_text(json.dumps(gt))
     cfg = {"dataset": {"root": "dataset"}, "tasks": "tasks.yaml", "views": {"geometry": ["image", "wrist_image"], "motion": "image"},
-           "output_root": "out", "stages": {"annotate": {"annotator": "manual", "manual": {"path": "gt.json"}},
+           "output_root": "out", "stages": {"annotate": {"annotator": "manual", "path": "gt.json"},
                                             "release": {"name": "bench", "version": "1"}}}
     (tmp / "run.yaml").write_text(yaml.safe_dump(cfg))
     cams = {k: CameraInfo(k, 256, 256, "video") for k in ("image", "wrist_image")}

@@ -104,8 +104,8 @@ def agreement() -> None:
     eps = ds.episodes()
     sidecar = ROOT / "demo/robosuite/sidecar"
     src = make_mask_source(cfg.stages.masks, cfg)
-    entities = list(cfg.stages.masks.replay.entities)
-    views = list(cfg.stages.masks.replay.cameras)
+    entities = list(cfg.stages.masks.entities)
+    views = list(cfg.stages.masks.cameras)
     agree = {v: [0, 0] for v in views}
     t0 = time.perf_counter()
     for ep in eps:
@@ -128,12 +128,12 @@ def agreement() -> None:
     # shifted by one frame: state t is the recorded state t-1 (the first repeated)
     with tempfile.TemporaryDirectory() as td:
         shifted = Path(td) / "shifted.hdf5"
-        shutil.copy(cfg.path(cfg.stages.masks.replay.path), shifted)
+        shutil.copy(cfg.path(cfg.stages.masks.path), shifted)
         with h5py.File(shifted, "r+") as f:
             for k in f["data"]:
                 s = f["data"][k]["states"][()]
                 f["data"][k]["states"][...] = np.concatenate([s[:1], s[:-1]])
-        params = cfg.stages.masks.replay.model_copy(update={"path": shifted})
+        params = cfg.stages.masks.model_copy(update={"path": shifted})
         from focal_prep.masks.replay import ReplaySource
 
         bad = ReplaySource(params, cfg)

@@ -100,7 +100,7 @@ def make_episode(n_frames: int, views: int, size: int, atoms: int, seed: int = 0
 def run(args: argparse.Namespace) -> dict[str, float]:
     import torch
 
-    from focal_prep.config import GeometryTeacherParams
+    from focal_prep.config import VGGTTeacherParams
     from focal_prep.math.atoms import frame_atom_coverage
     from focal_prep.stages.teacher_pass import run_teacher
     from focal_prep.teachers.gpu import autocast
@@ -109,7 +109,7 @@ def run(args: argparse.Namespace) -> dict[str, float]:
     if args.threads:
         torch.set_num_threads(args.threads)
     agg, dim, model_name = build_model(args.model)
-    params = GeometryTeacherParams(kind="vggt", checkpoint=Path("unused"), batch_frames=args.batch, dtype=args.dtype, device=args.device)
+    params = VGGTTeacherParams(checkpoint=Path("unused"), batch_frames=args.batch, dtype=args.dtype, device=args.device)
     teacher = VGGTGeometryTeacher(params, model=SimpleNamespace(aggregator=agg), dim=dim)
     dev = teacher.device
     agg.to(dev)

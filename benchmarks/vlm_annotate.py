@@ -47,7 +47,7 @@ def config(tmp: Path, annotate: dict) -> Path:
     raw["tasks"] = str(ROOT / "manifests/demo/robosuite_tasks.yaml")
     raw["output_root"] = str(tmp / "out")
     raw["stages"]["annotate"] = annotate
-    raw["stages"]["masks"]["sim"]["sidecar"] = str(DEMO / "sidecar")
+    raw["stages"]["masks"]["sidecar"] = str(DEMO / "sidecar")
     tmp.mkdir(parents=True, exist_ok=True)
     (tmp / "run.yaml").write_text(yaml.safe_dump(raw))
     return tmp / "run.yaml"
@@ -108,7 +108,7 @@ def main() -> None:
         print(f"transformers serve: /health answered {srv.startup_s:.1f} s after start")
         vlm = {"model": str(model), "base_url": url, "views": ["image", "wrist_image"], "sample_fps": 2.0, "tile_size": 96,
                "sampling": {"max_tokens": 48}, "max_retries": 1, "timeout_s": 120}
-        path = config(tmp / "serve", {"annotator": "vlm", "vlm": vlm})
+        path = config(tmp / "serve", {"annotator": "vlm", **vlm})
         w1, c1, a1 = timed_annotate(path)
         w2, c2, a2 = timed_annotate(path, force=True)
         flagged = sum(json.loads(b)["validation"].get("flagged", False) for b in a1.values())
@@ -127,7 +127,7 @@ def main() -> None:
     # 2 ------------------------------------------------------------------ QA with known offsets
     offsets = {0: 3, 1: -2, 2: 5, 3: 0}
     with ScriptedServer(lambda b, n: {"text": answer(which_episode(b), offsets[which_episode(b)])}) as ss:
-        qpath = config(tmp / "qa", {"annotator": "vlm", "vlm": {"model": "scripted", "base_url": ss.url, "views": ["image"], "tile_size": 64}})
+        qpath = config(tmp / "qa", {"annotator": "vlm", "model": "scripted", "base_url": ss.url, "views": ["image"], "tile_size": 64})
         timed_annotate(qpath)
         print(f"scripted server answered {ss.count} requests")
     qa = json.loads(capture(["review", str(qpath), "--qa", "--ground-truth", str(DEMO / "ground_truth.json"), "--json"]))
@@ -142,7 +142,7 @@ def main() -> None:
         return {"text": answer(e, entity_swap=("red_cube", "yellow_mug") if e == 2 else None)}
 
     with ScriptedServer(script) as ss:
-        ann = {"annotator": "vlm", "review": "review.json", "vlm": {"model": "scripted", "base_url": ss.url, "views": ["image"], "tile_size": 64}}
+        ann = {"annotator": "vlm", "review": "review.json", "model": "scripted", "base_url": ss.url, "views": ["image"], "tile_size": 64}
         rpath = config(tmp / "review", ann)
         cfg = load_run_config(rpath)
         t0 = time.perf_counter()

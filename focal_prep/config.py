@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from .components import Backend, ComponentParams, Registry
 from .errors import ConfigError
 
 
@@ -87,11 +88,33 @@ class IngestParams(Strict):
     decode_check: bool = Field(True, description="Decode every frame once to catch corrupt images early.")
 
 
-class ManualAnnotatorParams(Strict):
+# Pluggable components (focal_prep/components.py): each backend has its own config class with a
+# `Literal` discriminator and only its own fields, on a small base with the fields its kind
+# shares; the stage's field is the discriminated union of the kind's registry (defined below
+# each kind). A new backend: one module, one config class here, one registry line.
+
+# --- annotators: `stages.annotate: {annotator: NAME, <its fields>, review: ...}` -------------
+
+
+class AnnotateCommon(ComponentParams):
+    """Fields every annotator has (review decisions apply to any annotator's output)."""
+
+    discriminator: ClassVar[str] = "annotator"
+    model_requests_per_episode: ClassVar[int] = 0  # model requests per episode, for `focal-prep plan`
+
+    annotator: str = Field(description="the backend (one of its registry's names)")
+    review: Path | None = Field(None, description="review file (focal-prep review): accept/reject/edit per episode")
+    review_state: Literal["accepted", "rejected", "unreviewed"] = "unreviewed"
+
+
+class ManualAnnotatorParams(AnnotateCommon):
+    annotator: Literal["manual"] = "manual"
     path: Path = Field(description="Annotation file (JSON), format in docs/annotations.md.")
 
 
 class GripperEventsParams(Strict):
+    """The gripper signal (also the VLM annotator's snapping signal)."""
+
     state_key: str = "state"
     gripper_dims: list[int] = Field(default_factory=lambda: [-2, -1], description="State dims of the gripper fingers.")
     reduce: Literal["spread", "mean"] = Field(
@@ -104,6 +127,10 @@ class GripperEventsParams(Strict):
     min_gap_frames: int = Field(3, ge=1, description="Events closer than this are merged.")
 
 
+class GripperEventsAnnotatorParams(AnnotateCommon, GripperEventsParams):
+    annotator: Literal["gripper-events"] = "gripper-events"
+
+
 # --- vlm annotator (issue 13) ------------------------------------------------------------
 class VLMSamplingParams(Strict):
     """Decoding parameters: part of the model identity and of every cache key."""
@@ -114,7 +141,10 @@ class VLMSamplingParams(Strict):
     seed: int = 0
 
 
-class VLMAnnotatorParams(Strict):
+class VLMAnnotatorParams(AnnotateCommon):
+    model_requests_per_episode: ClassVar[int] = 1
+
+    annotator: Literal["vlm"] = "vlm"
     backend: Literal["openai", "transformers"] = Field(
         "openai", description="openai: any OpenAI-compatible server (vLLM, SGLang, transformers serve, hosted); transformers: in-process"
     )
@@ -152,24 +182,34 @@ class VLMAnnotatorParams(Strict):
 # --- end vlm annotator -------------------------------------------------------------------
 
 
-class AnnotateParams(Strict):
-    annotator: Literal["manual", "gripper-events", "vlm"] = "manual"
-    manual: ManualAnnotatorParams | None = None
-    gripper_events: GripperEventsParams = GripperEventsParams()
-    vlm: VLMAnnotatorParams | None = None  # issue 13
-    review: Path | None = Field(None, description="review file (focal-prep review): accept/reject/edit per episode")  # issue 13
-    review_state: Literal["accepted", "rejected", "unreviewed"] = "unreviewed"
+VLM_BACKEND_MODULES = {"openai": ("openai",), "transformers": ("transformers",)}
 
-    @model_validator(mode="after")
-    def _backend_params(self) -> "AnnotateParams":
-        if self.annotator == "manual" and self.manual is None:
-            raise ValueError("annotator 'manual' needs `manual: {path: ...}`")
-        if self.annotator == "vlm" and self.vlm is None:  # issue 13
-            raise ValueError("annotator 'vlm' needs `vlm: {backend: ..., model: ..., views: [...]}`")
-        return self
+ANNOTATORS = Registry("annotator", "annotator", {
+    "manual": Backend(ManualAnnotatorParams, "focal_prep.annotators.manual:ManualAnnotator"),
+    "gripper-events": Backend(GripperEventsAnnotatorParams, "focal_prep.annotators.gripper_events:GripperEventsAnnotator"),
+    "vlm": Backend(VLMAnnotatorParams, "focal_prep.annotators.vlm:VLMAnnotator", extra="vlm", needs=lambda p: VLM_BACKEND_MODULES[p.backend]),
+}, default="manual", legacy_blocks={"manual": "manual", "gripper_events": "gripper-events", "vlm": "vlm"})
+AnnotateParams = ANNOTATORS.field_type()
 
 
-class SimMaskParams(Strict):
+# --- mask sources: `stages.masks: {source: NAME, <its fields>, near_full_fraction: ...}` ------
+
+
+class MasksCommon(ComponentParams):
+    discriminator: ClassVar[str] = "source"
+
+    source: str = Field(description="the backend (one of its registry's names)")
+    near_full_fraction: float = Field(0.9, gt=0, le=1, description="QA flag for masks covering more of the image (open-vocabulary sources also flag their tracks with it).")
+
+
+class NoMaskParams(MasksCommon):
+    """No masks: only full-scope targets are valid."""
+
+    source: Literal["none"] = "none"
+
+
+class SimMaskParams(MasksCommon):
+    source: Literal["sim"] = "sim"
     sidecar: Path = Field(description="Lossless mask sidecar (.npz per episode) written by the demo generator.")
 
 
@@ -182,7 +222,8 @@ class ReplayAlignmentParams(Strict):
     enabled: bool = True
 
 
-class ReplayMaskParams(Strict):
+class ReplayMaskParams(MasksCommon):
+    source: Literal["replay"] = "replay"
     format: Literal["robomimic-hdf5", "robocasa-extras"] = Field(description="Layout of the recorded states (docs/replay.md).")
     path: Path = Field(description="The HDF5 file, or the folder holding extras/.")
     cameras: dict[str, str] = Field(description="Dataset view -> MuJoCo camera name.")
@@ -200,7 +241,8 @@ class ReplayMaskParams(Strict):
 
 
 # --- open-vocabulary mask sources (issue 14: focal_prep/masks/grounded_sam2.py, sam3.py) ---
-class GroundedSam2Params(Strict):
+class GroundedSam2Params(MasksCommon):
+    source: Literal["grounded-sam2"] = "grounded-sam2"
     detector: Path = Field(description="GroundingDINO from_pretrained folder (GroundingDinoForObjectDetection + processor).")
     segmenter: Path = Field(description="SAM 2 video from_pretrained folder (Sam2VideoModel + Sam2VideoProcessor).")
     box_threshold: float = Field(0.35, ge=0, le=1)
@@ -210,36 +252,28 @@ class GroundedSam2Params(Strict):
     label_weight: float = Field(0.5, ge=0)
     min_label_similarity: float = Field(0.5, gt=0, le=1, description="Label/phrase word overlap for re-acquiring a lost track.")
     low_score: float = Field(0.4, ge=0, le=1, description="QA flag for matched detections scoring below this.")
-    near_full_fraction: float = Field(0.9, gt=0, le=1)
     device: Literal["auto", "cpu", "cuda"] = "auto"
     dtype: Literal["float32", "bfloat16", "float16"] = Field("float32", description="SAM 2 dtype (bfloat16 halves its memory on GPU).")
 
 
-class Sam3Params(Strict):
+class Sam3Params(MasksCommon):
+    source: Literal["sam3"] = "sam3"
     model: Path = Field(description="SAM 3 video from_pretrained folder (Sam3VideoModel + Sam3VideoProcessor).")
     score_threshold: float = Field(0.5, ge=0, le=1, description="Objects scoring below this on a frame are dropped there.")
     window_frames: int = Field(64, ge=2, description="Frames per SAM 3 session (bounds memory); windows share one frame.")
     low_score: float = Field(0.4, ge=0, le=1)
-    near_full_fraction: float = Field(0.9, gt=0, le=1)
     device: Literal["auto", "cpu", "cuda"] = "auto"
 # --- end of open-vocabulary mask sources ---
 
 
-class MasksParams(Strict):
-    source: Literal["sim", "replay", "grounded-sam2", "sam3", "none"] = Field("sim", description="'none': no masks; only full-scope targets are valid.")
-    sim: SimMaskParams | None = None
-    replay: ReplayMaskParams | None = None
-    grounded_sam2: GroundedSam2Params | None = None
-    sam3: Sam3Params | None = None
-    near_full_fraction: float = Field(0.9, gt=0, le=1, description="QA flag for masks covering more of the image.")
-
-    @model_validator(mode="after")
-    def _backend_params(self) -> "MasksParams":
-        """A source needs its own block: ``source: X`` reads the field named X (dashes as
-        underscores), e.g. ``sim: {sidecar: ...}``."""
-        if self.source != "none" and getattr(self, self.source.replace("-", "_"), None) is None:
-            raise ValueError(f"source {self.source!r} needs `{self.source.replace('-', '_')}: {{...}}` with its parameters")
-        return self
+MASK_SOURCES = Registry("mask source", "source", {
+    "none": Backend(NoMaskParams, "focal_prep.masks.none:NoMaskSource"),
+    "sim": Backend(SimMaskParams, "focal_prep.masks.sim:SimSidecarSource"),
+    "replay": Backend(ReplayMaskParams, "focal_prep.masks.replay:ReplaySource", extra="replay", needs=("mujoco", "h5py")),
+    "grounded-sam2": Backend(GroundedSam2Params, "focal_prep.masks.grounded_sam2:GroundedSam2Source", extra="segment", needs=("transformers", "scipy")),
+    "sam3": Backend(Sam3Params, "focal_prep.masks.sam3:Sam3Source", extra="segment", needs=("transformers",)),
+}, default="sim", legacy_blocks={"sim": "sim", "replay": "replay", "grounded_sam2": "grounded-sam2", "sam3": "sam3"})
+MasksParams = MASK_SOURCES.field_type()
 
 
 class AuditParams(Strict):
@@ -248,50 +282,84 @@ class AuditParams(Strict):
     )
 
 
-class GeometryTeacherParams(Strict):
-    kind: Literal["patch-stats-reference", "vggt"] = "patch-stats-reference"
+# --- teachers: `stages.geometry.teacher: {kind: NAME, <its fields>}`, likewise motion ------------
+
+
+class GeometryTeacherCommon(ComponentParams):
+    discriminator: ClassVar[str] = "kind"
+    runs_on: ClassVar[str] = "gpu"  # "cpu" for the CPU stand-ins (`focal-prep plan` says so)
+
+    kind: str = Field(description="the backend (one of its registry's names)")
     mode: Literal["crop", "pad"] = "crop"
-    checkpoint: Path | None = Field(None, description="Local VGGT weights (model.pt or a from_pretrained folder).")
     batch_frames: int = Field(8, ge=1)
+
+
+class PatchStatsTeacherParams(GeometryTeacherCommon):
+    runs_on: ClassVar[str] = "cpu"
+
+    kind: Literal["patch-stats-reference"] = "patch-stats-reference"
     seed: int = Field(0, description="Projection seed of the reference teacher.")
-    # kind 'vggt' (focal_prep/teachers/vggt.py)
+
+
+class VGGTTeacherParams(GeometryTeacherCommon):
+    """focal_prep/teachers/vggt.py"""
+
+    kind: Literal["vggt"] = "vggt"
+    checkpoint: Path = Field(description="Local VGGT weights (model.pt or a from_pretrained folder of facebook/VGGT-1B).")
     dtype: Literal["auto", "bf16", "fp16", "fp32"] = Field("auto", description="Autocast precision; auto: bf16 (fp16 below compute capability 8), fp32 on CPU.")
     device: Literal["auto", "cpu", "cuda"] = "auto"
 
-    @model_validator(mode="after")
-    def _vggt_needs_checkpoint(self) -> "GeometryTeacherParams":
-        if self.kind == "vggt" and self.checkpoint is None:
-            raise ValueError("kind 'vggt' needs `checkpoint:` (a local model.pt or from_pretrained folder of facebook/VGGT-1B)")
-        return self
+
+VGGT_HINT = ("`vggt` itself is on no package index: install it from its git source, "
+             "`pip install git+https://github.com/facebookresearch/vggt` (or `pip install -e <your vggt checkout>`); see README 'Real teachers'")
+
+GEOMETRY_TEACHERS = Registry("geometry teacher", "kind", {
+    "patch-stats-reference": Backend(PatchStatsTeacherParams, "focal_prep.teachers.reference:PatchStatsGeometryTeacher"),
+    "vggt": Backend(VGGTTeacherParams, "focal_prep.teachers.vggt:VGGTGeometryTeacher", extra="vggt", needs=("vggt", "einops", "safetensors"), hint=VGGT_HINT),
+}, default="patch-stats-reference")
+GeometryTeacherParams = GEOMETRY_TEACHERS.field_type()
 
 
 class GeometryParams(Strict):
-    teacher: GeometryTeacherParams = GeometryTeacherParams()
+    teacher: GeometryTeacherParams = PatchStatsTeacherParams()
     audit: AuditParams = AuditParams()
 
 
-class MotionTeacherParams(Strict):
-    kind: Literal["dis-flow-reference", "track4world"] = "dis-flow-reference"
-    flow_size: int = Field(630, ge=45, le=630, description="Reference teacher: side at which DIS flow is computed.")
-    checkpoint: Path | None = Field(None, description="kind 'track4world': the local track4world_da3.pth.")
+class MotionTeacherCommon(ComponentParams):
+    discriminator: ClassVar[str] = "kind"
+    runs_on: ClassVar[str] = "gpu"
+
+    kind: str = Field(description="the backend (one of its registry's names)")
+
+
+class DISFlowTeacherParams(MotionTeacherCommon):
+    runs_on: ClassVar[str] = "cpu"
+
+    kind: Literal["dis-flow-reference"] = "dis-flow-reference"
+    flow_size: int = Field(630, ge=45, le=630, description="Side at which DIS flow is computed.")
     seed: int = 0
-    # kind 'track4world' (focal_prep/teachers/track4world.py)
-    repo: Path | None = Field(None, description="Local checkout of TencentARC/Track4World (imported from, never modified).")
-    da3_snapshot: Path | None = Field(None, description="Local snapshot folder of depth-anything/DA3-GIANT-1.1.")
+
+
+class Track4WorldTeacherParams(MotionTeacherCommon):
+    """focal_prep/teachers/track4world.py (local paths; see README 'Real teachers')"""
+
+    kind: Literal["track4world"] = "track4world"
+    repo: Path = Field(description="Local checkout of TencentARC/Track4World (imported from, never modified).")
+    checkpoint: Path = Field(description="The local track4world_da3.pth.")
+    da3_snapshot: Path = Field(description="Local snapshot folder of depth-anything/DA3-GIANT-1.1.")
     dtype: Literal["auto", "fp16", "fp32"] = Field("auto", description="auto: fp16 autocast on CUDA (as upstream), fp32 on CPU.")
     device: Literal["auto", "cpu", "cuda"] = "auto"
 
-    @model_validator(mode="after")
-    def _track4world_needs_paths(self) -> "MotionTeacherParams":
-        if self.kind == "track4world":
-            missing = [k for k in ("repo", "checkpoint", "da3_snapshot") if getattr(self, k) is None]
-            if missing:
-                raise ValueError(f"kind 'track4world' needs {', '.join(f'`{k}:`' for k in missing)} (local paths; see README 'Real teachers')")
-        return self
+
+MOTION_TEACHERS = Registry("motion teacher", "kind", {
+    "dis-flow-reference": Backend(DISFlowTeacherParams, "focal_prep.teachers.reference:DISFlowMotionTeacher"),
+    "track4world": Backend(Track4WorldTeacherParams, "focal_prep.teachers.track4world:Track4WorldMotionTeacher"),
+}, default="dis-flow-reference")
+MotionTeacherParams = MOTION_TEACHERS.field_type()
 
 
 class MotionParams(Strict):
-    teacher: MotionTeacherParams = MotionTeacherParams()
+    teacher: MotionTeacherParams = DISFlowTeacherParams()
     audit: AuditParams = AuditParams()
 
 
@@ -308,11 +376,15 @@ class ReleaseParams(Strict):
 class StagesConfig(Strict):
     ingest: IngestParams = IngestParams()
     annotate: AnnotateParams | None = None
-    masks: MasksParams = MasksParams(source="none")
+    masks: MasksParams = NoMaskParams()
     geometry: GeometryParams = GeometryParams()
     motion: MotionParams = MotionParams()
     stats: StatsParams = StatsParams()
     release: ReleaseParams | None = None
+
+
+# Every component registry: validation messages drop their union tags from error locations.
+COMPONENTS = (MASK_SOURCES, ANNOTATORS, GEOMETRY_TEACHERS, MOTION_TEACHERS)
 
 
 class CostParams(Strict):
@@ -467,15 +539,57 @@ def load_mcap_config(path: str | Path) -> McapConvertConfig:
 # ----------------------------------------------------------------------------- loading
 
 
-def _format_validation(path: Path, err: ValidationError) -> str:
-    lines = [f"{path}: invalid configuration"]
+def _error_loc(loc: tuple, raw: Any) -> tuple[list[str], tuple[Registry, str] | None]:
+    """An error's location as the user wrote it, and the component backend it is inside:
+    pydantic puts a discriminated union's tag into the location (``stages.masks.sim.sidecar``);
+    the flat config has no such key, so a tag that is not a key of the input at that point is
+    dropped (``stages.masks.sidecar``)."""
+    out, node, inside = [], raw, None
+    for part in loc:
+        if isinstance(node, dict) and part not in node:
+            reg = next((r for r in COMPONENTS if part in r.backends and node.get(r.discriminator, r.default) == part), None)
+            if reg is not None:
+                inside = (reg, part)
+                continue
+        out.append(str(part))
+        if isinstance(node, dict):
+            node = node.get(part)
+        elif isinstance(node, list) and isinstance(part, int) and 0 <= part < len(node):
+            node = node[part]
+        else:
+            node = None
+    return out, inside
+
+
+def _error_message(e: dict, loc: list[str], inside: tuple[Registry, str] | None) -> tuple[list[str], str]:
+    if e["type"] == "extra_forbidden":
+        if inside is None or len(e["loc"]) < 2:
+            return loc, "unknown key"
+        reg, name = inside
+        key = e["loc"][-1]
+        owners = [n for n in reg.names if key in reg[n].params.model_fields]
+        return loc, f"unknown key for {reg.what} {name!r}" + (f" (a field of {', '.join(map(repr, owners))})" if owners else "")
+    if e["type"] in ("union_tag_invalid", "union_tag_not_found"):
+        ctx = e.get("ctx", {})
+        disc, tags = ctx.get("discriminator", "").strip("'"), set(re.findall(r"'([^']*)'", str(ctx.get("expected_tags", ""))))
+        reg = next((r for r in COMPONENTS if r.discriminator == disc and (not tags or tags == set(r.backends))), None)
+        valid = ", ".join(reg.names) if reg else str(ctx.get("expected_tags", ""))
+        what = reg.what if reg else "value"
+        if e["type"] == "union_tag_not_found":
+            return [*loc, disc], f"missing (one of: {valid})"
+        return [*loc, disc], f"unknown {what} {e['ctx']['tag']!r} (one of: {valid})"
+    return loc, e["msg"]
+
+
+def _format_validation(path: Path, err: ValidationError, raw: Any = None) -> str:
+    """One line per error: ``FILE: dotted.field: what is wrong`` (one error: one line)."""
+    lines = []
     for e in err.errors():
-        loc = ".".join(str(x) for x in e["loc"]) or "(top level)"
-        msg = e["msg"]
-        if e["type"] == "extra_forbidden":
-            msg = "unknown key"
-        lines.append(f"  {loc}: {msg}")
-    return "\n".join(lines)
+        loc, msg = _error_message(e, *_error_loc(tuple(e["loc"]), raw))
+        lines.append(f"{'.'.join(loc) or '(top level)'}: {msg}")
+    if len(lines) == 1:
+        return f"{path}: {lines[0]}"
+    return "\n".join([f"{path}: invalid configuration ({len(lines)} errors)", *(f"  {x}" for x in lines)])
 
 
 class _UniqueKeyLoader(yaml.SafeLoader):
@@ -520,7 +634,7 @@ def _load_file_config(path: str | Path, model: type[FileConfig]):
     try:
         cfg = model.model_validate(raw)
     except ValidationError as e:
-        raise ConfigError(_format_validation(path, e)) from None
+        raise ConfigError(_format_validation(path, e, raw)) from None
     return cfg.model_copy(update={"source_path": path})
 
 
@@ -536,4 +650,4 @@ def load_task_manifest(path: str | Path) -> TaskManifest:
     try:
         return TaskManifest.model_validate(raw)
     except ValidationError as e:
-        raise ConfigError(_format_validation(path, e)) from None
+        raise ConfigError(_format_validation(path, e, raw)) from None

@@ -150,7 +150,7 @@ def default_times(config, views: int) -> dict[str, UnitTime]:
     cost = getattr(config, "cost", None)
     geo_kind = config.stages.geometry.teacher.kind
     mot_kind = config.stages.motion.teacher.kind
-    stand_in = {"geometry": geo_kind != "vggt", "motion": mot_kind != "track4world"}
+    stand_in = {"geometry": type(config.stages.geometry.teacher).runs_on == "cpu", "motion": type(config.stages.motion.teacher).runs_on == "cpu"}
     out = {}
     if cost is not None and cost.geometry_s_per_frame is not None:
         out["geometry"] = UnitTime(cost.geometry_s_per_frame, "config cost.geometry_s_per_frame", cost.device)
@@ -174,7 +174,8 @@ def estimate(meta: DatasetMeta, config, times: dict[str, UnitTime], atoms_per_vi
     geo_s, mot_s = frames * times["geometry"].seconds, clips * times["motion"].seconds
     annotate = config.stages.annotate
     annotator = getattr(annotate, "annotator", None) if annotate is not None else None
-    vlm_requests = len(meta.episodes) if annotator == "vlm" else 0
+    per_episode = getattr(type(annotate), "model_requests_per_episode", 0)  # 1 for the vlm annotator
+    vlm_requests = len(meta.episodes) * per_episode
     cache_geo = frames * V * atoms_per_view * (GEOMETRY_DIM + 1) * 4
     cache_mot = clips * atoms_per_view * (MOTION_DIM + 1) * 4
     cache: dict[str, Any] = {"geometry_atom_sums": int(cache_geo), "motion_atom_sums": int(cache_mot)}
@@ -205,7 +206,7 @@ def estimate(meta: DatasetMeta, config, times: dict[str, UnitTime], atoms_per_vi
                              + ("; masks: one bit per pixel per entity of the task per view, before compression (an upper bound: stored masks compress well)" if entities_per_episode is not None else "; masks not counted (no task manifest)"),
         "release_bytes": {"shards": int(shards), "rows_table_uncompressed": int(rows_table), "stats": int(stats), "total": int(shards + rows_table + stats)},
         "release_assumptions": f"{SCOPES} scopes x ({GEOMETRY_DIM}+{MOTION_DIM}) float32 per row; rows table counted as fixed-width columns uncompressed (text columns not counted; zstd parquet is smaller)",
-        "vlm_requests": {"requests": vlm_requests, "annotator": annotator or "none", "unit": "one per episode" if annotator == "vlm" else "no VLM annotator configured"},
+        "vlm_requests": {"requests": vlm_requests, "annotator": annotator or "none", "unit": "one per episode" if per_episode else "no VLM annotator configured"},
     }
 
 
@@ -244,9 +245,9 @@ def calibrate(config, meta: DatasetMeta, units: int, seed: int = 0) -> dict[str,
     batch = np.stack([frames(v, 1)[0] for v in views])[None]  # [1, V, H, W, 3]
     clip = frames(config.views.motion, config.clip_frames + 1)
     out = {}
-    for name, teacher, kind, x in (("geometry", geo, config.stages.geometry.teacher.kind, batch),
-                                   ("motion", mot, config.stages.motion.teacher.kind, clip)):
-        device = "cpu" if kind.endswith("-reference") else "gpu"
+    for name, teacher, params, x in (("geometry", geo, config.stages.geometry.teacher, batch),
+                                     ("motion", mot, config.stages.motion.teacher, clip)):
+        device = type(params).runs_on
         run(teacher, x)
         t0 = time.perf_counter()
         for _ in range(units):

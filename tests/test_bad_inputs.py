@@ -53,8 +53,8 @@ CONFIG_CASES = {
     "task manifest unknown entity": (lambda p: edit_yaml(p.with_name("tasks.yaml"), lambda r: r["tasks"][0]["subtasks"][0].update(entities=["spoon"])), "names entities ['spoon'] that the task does not list"),
     "output root under a file": (lambda p: (p.with_name("blocker").write_text("x"), edit_yaml(p, lambda r: r.update(output_root="blocker/out"))), "cannot be a folder here"),
     "bad release name": (lambda p: edit_yaml(p, lambda r: r["stages"].update(release={"name": "../escape", "version": "1"})), "stages.release.name"),
-    "manual annotator without a file": (lambda p: edit_yaml(p, lambda r: r["stages"]["annotate"].pop("manual")), "annotator 'manual' needs"),
-    "missing annotation file": (lambda p: edit_yaml(p, lambda r: r["stages"]["annotate"].update(manual={"path": "none.json"})), "manual annotation file not found"),
+    "manual annotator without a file": (lambda p: edit_yaml(p, lambda r: r["stages"]["annotate"].pop("path")), "stages.annotate.path: Field required"),
+    "missing annotation file": (lambda p: edit_yaml(p, lambda r: r["stages"]["annotate"].update(path="none.json")), "manual annotation file not found"),
     "annotation file not JSON": (lambda p: (p.with_name("ground_truth.json").write_text("{oops")), "invalid JSON"),
     "annotation file of another format": (lambda p: (p.with_name("ground_truth.json").write_text(json.dumps({"format": "x", "episodes": {}}))), "format must be"),
     "missing sidecar": (lambda p: shutil.rmtree(p.parent / "sidecar"), "mask sidecar has no meta.json"),
@@ -141,7 +141,7 @@ def test_nan_in_the_gripper_state(demo_copy, capsys):
     import pyarrow.parquet as pq
 
     cfg_path = demo_copy()
-    edit_yaml(cfg_path, lambda r: r["stages"]["annotate"].update(annotator="gripper-events"))
+    edit_yaml(cfg_path, lambda r: r["stages"].update(annotate={"annotator": "gripper-events"}))
     data = next((cfg_path.parent / "dataset/data").rglob("*.parquet"))
     t = pq.read_table(data)
     state = np.array(t["state"].to_pylist(), np.float32)

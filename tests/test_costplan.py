@@ -75,11 +75,11 @@ def test_overrides_from_the_config_and_flags(tmp_path, capsys):
 def test_vlm_requests_are_one_per_episode():
     from focal_prep.costplan import DatasetMeta, EpisodeMeta, UnitTime
 
-    class Annotate:
-        annotator = "vlm"
+    from focal_prep.config import VLMAnnotatorParams
 
+    vlm = VLMAnnotatorParams(model="m", base_url="http://127.0.0.1:9/v1", views=["image"])
     cfg = load_run_config(Path(__file__).parents[1] / "manifests" / "demo" / "robosuite.yaml")
-    cfg = cfg.model_copy(update={"stages": cfg.stages.model_copy(update={"annotate": Annotate()})})
+    cfg = cfg.model_copy(update={"stages": cfg.stages.model_copy(update={"annotate": vlm})})
     meta = DatasetMeta("v3.0", 10.0, [EpisodeMeta(i, 20 + i, "t") for i in range(7)], {"image": (128, 128), "wrist_image": (128, 128)})
     times = {"geometry": UnitTime(0.05, "x", "gpu"), "motion": UnitTime(1.0, "x", "cpu")}
     plan = estimate(meta, cfg, times, 4.0)

@@ -52,7 +52,7 @@ def test_cache_and_invalidation(demo_copy):
     assert st["motion"] == {"run": 2}
     assert "parameter changed: teacher.preprocessing.flow_size: 210 -> 105" in plan.describe()
     # an annotation edit of episode 0 re-runs episode 0's annotation and pooling only
-    gt = cfg.path(cfg.stages.annotate.manual.path)
+    gt = cfg.path(cfg.stages.annotate.path)
     d = json.loads(gt.read_text())
     d["episodes"]["0"][1]["start"] += 2
     gt.write_text(json.dumps(d))
@@ -139,7 +139,7 @@ def test_local_processes_match_serial(demo_copy, tmp_path):
 def test_bad_episode_is_reported_or_excluded(demo_copy):
     cfg_path = demo_copy()
     cfg = load_run_config(cfg_path)
-    gt = cfg.path(cfg.stages.annotate.manual.path)
+    gt = cfg.path(cfg.stages.annotate.path)
     d = json.loads(gt.read_text())
     d["episodes"]["1"][1]["start"] = 0  # goes backwards
     gt.write_text(json.dumps(d))
@@ -193,7 +193,7 @@ def test_planning_fails_early_on_a_missing_view_or_a_mismatched_sidecar(demo_cop
     raw["views"]["geometry"] = ["image", "wrist_image"]
     cfg.source_path.write_text(yaml.safe_dump(raw))
     cfg = load_run_config(cfg.source_path)
-    side = cfg.path(cfg.stages.masks.sim.sidecar) / "meta.json"
+    side = cfg.path(cfg.stages.masks.sidecar) / "meta.json"
     meta = json.loads(side.read_text())
     meta["episodes"]["2"] = {"length": 5}
     side.write_text(json.dumps(meta))

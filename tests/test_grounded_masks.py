@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from pydantic import TypeAdapter
 
 from focal_prep.atomic import load_npz
 from focal_prep.config import GroundedSam2Params, MasksParams, TaskSpec
@@ -134,8 +135,8 @@ def test_grounded_sam2_identity_without_loading_and_plan_time_checks(tiny_models
     missing = GroundedSam2Source(GroundedSam2Params(detector=tmp_path / "nope", segmenter=tiny_models[1]))
     with pytest.raises(ConfigError, match="nope"):
         missing.check([])
-    with pytest.raises(ValueError, match="grounded_sam2"):
-        MasksParams(source="grounded-sam2")
+    with pytest.raises(ValueError, match=r"grounded-sam2.detector\n  Field required"):
+        TypeAdapter(MasksParams).validate_python({"source": "grounded-sam2"})
 
 
 def test_grounded_sam2_real_path_shapes_storage_and_qa(tiny_models, tmp_path):

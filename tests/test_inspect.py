@@ -94,7 +94,7 @@ def test_ground_truth_beside_the_annotators_boundaries(demo_release, tmp_path):
 
     cfg_path, _ = demo_release
     cfg = load_run_config(cfg_path)
-    gt = json.loads(cfg.path(cfg.stages.annotate.manual.path).read_text())
+    gt = json.loads(cfg.path(cfg.stages.annotate.path).read_text())
     gt["episodes"]["0"][1]["start"] += 3  # a "ground truth" 3 frames later than the annotation
     gt_path = tmp_path / "gt.json"
     gt_path.write_text(json.dumps(gt))

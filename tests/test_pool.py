@@ -83,7 +83,7 @@ def test_torch_features_are_reduced_where_they_live():
 
 
 def _set_start(cfg, episode: int, subtask: int, delta: int) -> None:
-    gt = cfg.path(cfg.stages.annotate.manual.path)
+    gt = cfg.path(cfg.stages.annotate.path)
     d = json.loads(gt.read_text())
     d["episodes"][str(episode)][subtask]["start"] += delta
     gt.write_text(json.dumps(d))
@@ -130,7 +130,7 @@ def test_a_task_manifest_edit_re_annotates_that_task_only(demo_copy):
     man["tasks"][1]["subtasks"][0]["entities"] = list(man["tasks"][1]["subtasks"][0]["entities"])  # same content: nothing changes
     man_path.write_text(yaml.safe_dump(man))
     assert all(not v for v in _to_run(build_plan(cfg, until="pool")).values())
-    gt = json.loads(cfg.path(cfg.stages.annotate.manual.path).read_text())
+    gt = json.loads(cfg.path(cfg.stages.annotate.path).read_text())
     task0 = man["tasks"][0]["task"]
     ep_of_task0 = [int(k) for k, rows in gt["episodes"].items() if rows[0]["description"] == man["tasks"][0]["subtasks"][0]["description"]]
     desc = man["tasks"][0]["subtasks"][0]["description"]
@@ -204,7 +204,7 @@ def test_an_annotation_naming_an_entity_without_masks_is_a_named_error(demo_copy
     # the annotation names an entity that the task manifest (and so the masks) lacks
     man_path = cfg.path(cfg.tasks)
     man = yaml.safe_load(man_path.read_text())
-    gt_path = cfg.path(cfg.stages.annotate.manual.path)
+    gt_path = cfg.path(cfg.stages.annotate.path)
     gt = json.loads(gt_path.read_text())
     gt["episodes"]["0"][0]["entities"] = ["bowl", "spoon"]
     gt_path.write_text(json.dumps(gt))

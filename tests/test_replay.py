@@ -25,7 +25,7 @@ from focal_prep.sources import open_source
 
 ROOT = Path(__file__).resolve().parents[1]
 CFG = load_run_config(ROOT / "manifests/demo/robosuite_replay.yaml")
-PARAMS = CFG.stages.masks.replay
+PARAMS = CFG.stages.masks
 HDF5 = CFG.path(PARAMS.path)
 SIDECAR = ROOT / "demo/robosuite/sidecar"
 VIEWS = ["image", "wrist_image"]
@@ -231,10 +231,12 @@ def test_entity_the_task_names_but_the_config_lacks(dataset):
 
 
 def test_config_needs_replay_params():
+    from pydantic import TypeAdapter
+
     from focal_prep.config import MasksParams
 
-    with pytest.raises(ValueError, match="source 'replay' needs"):
-        MasksParams(source="replay")
+    with pytest.raises(ValueError, match=r"replay.format\n  Field required"):
+        TypeAdapter(MasksParams).validate_python({"source": "replay"})
 
 
 def test_too_few_states_for_the_episode_is_caught_at_plan_time(dataset, tmp_path):

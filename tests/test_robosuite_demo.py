@@ -59,7 +59,7 @@ def test_shipped_demo_is_consistent():
     cfg = load_run_config(ROOT / "manifests/demo/robosuite.yaml")
     src = open_source(cfg.path(cfg.dataset.root))
     eps = src.episodes()
-    side = SimSidecarSource(cfg.path(cfg.stages.masks.sim.sidecar))
+    side = SimSidecarSource(cfg.path(cfg.stages.masks.sidecar))
     side.check_dataset(len(eps))
     man = TaskManifest.model_validate(yaml.safe_load((ROOT / "manifests/demo/robosuite_tasks.yaml").read_text()))
     from focal_prep.demo.robosuite_demo import task_manifest

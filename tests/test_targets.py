@@ -52,7 +52,7 @@ def test_scopes_select_different_regions(demo_release):
 def test_subtask_text_and_entities_per_frame(demo_release):
     cfg_path, rel = demo_release
     cfg = load_run_config(cfg_path)
-    gt = json.loads(cfg.path(cfg.stages.annotate.manual.path).read_text())["episodes"]["0"]
+    gt = json.loads(cfg.path(cfg.stages.annotate.path).read_text())["episodes"]["0"]
     reader = ReleaseReader(rel)
     s2 = gt[1]["start"]
     assert reader.get(0, s2 - 1)["subtask_text"] == gt[0]["description"]

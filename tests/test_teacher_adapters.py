@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from pydantic import ValidationError
 
-from focal_prep.config import GeometryTeacherParams, MotionTeacherParams
+from focal_prep.config import DISFlowTeacherParams, Track4WorldTeacherParams, VGGTTeacherParams
 from focal_prep.errors import ConfigError, DataError
 from focal_prep.teachers import gpu
 from focal_prep.teachers import vggt as vggt_mod
@@ -74,8 +74,8 @@ class FakeAggregator(torch.nn.Module):
         return [torch.full_like(last, -1.0), last], self.patch_start_idx
 
 
-def geo_params(**kw) -> GeometryTeacherParams:
-    return GeometryTeacherParams(kind="vggt", checkpoint=Path("unused-model.pt"), **kw)
+def geo_params(**kw) -> VGGTTeacherParams:
+    return VGGTTeacherParams(checkpoint=Path("unused-model.pt"), **kw)
 
 
 def fake_vggt_teacher(**kw) -> VGGTGeometryTeacher:
@@ -193,7 +193,7 @@ def test_vggt_missing_package_says_how_to_install(monkeypatch, tmp_path):
     monkeypatch.setattr(vggt_mod.importlib.util, "find_spec", lambda name: None)
     (tmp_path / "model.pt").write_bytes(b"w")
     with pytest.raises(ConfigError, match="pip install"):  # at plan time: describe() finds no vggt
-        VGGTGeometryTeacher.describe(GeometryTeacherParams(kind="vggt", checkpoint=tmp_path / "model.pt"))
+        VGGTGeometryTeacher.describe(VGGTTeacherParams(checkpoint=tmp_path / "model.pt"))
 
 
 def test_vggt_describe_hashes_without_loading(monkeypatch, tmp_path):
@@ -208,7 +208,7 @@ def test_vggt_describe_hashes_without_loading(monkeypatch, tmp_path):
     monkeypatch.syspath_prepend(str(tmp_path / "site"))
     ckpt = tmp_path / "model.pt"
     ckpt.write_bytes(b"weights")
-    params = GeometryTeacherParams(kind="vggt", checkpoint=ckpt)
+    params = VGGTTeacherParams(checkpoint=ckpt)
     d = VGGTGeometryTeacher.describe(params)
     assert d["dim"] == 2048 and d["preprocessing"]["name"] == "vggt.load_and_preprocess_images" and "[-1]" in d["layer"]
     import hashlib
@@ -219,8 +219,8 @@ def test_vggt_describe_hashes_without_loading(monkeypatch, tmp_path):
 
 
 def test_vggt_config_needs_a_checkpoint():
-    with pytest.raises(ValidationError, match="needs `checkpoint:`"):
-        GeometryTeacherParams(kind="vggt")
+    with pytest.raises(ValidationError, match="checkpoint\n  Field required"):
+        VGGTTeacherParams()
 
 
 # ----------------------------------------------------------------------------- real vggt Aggregator
@@ -331,8 +331,8 @@ class FakeTrack4World(torch.nn.Module):
         raise AssertionError("the teacher must never call infer()")
 
 
-def motion_params(**kw) -> MotionTeacherParams:
-    return MotionTeacherParams(kind="track4world", repo=Path("t4w"), checkpoint=Path("t4w.pth"), da3_snapshot=Path("da3"), **kw)
+def motion_params(**kw) -> Track4WorldTeacherParams:
+    return Track4WorldTeacherParams(repo=Path("t4w"), checkpoint=Path("t4w.pth"), da3_snapshot=Path("da3"), **kw)
 
 
 def test_track4world_prepare_resizes_to_640_and_normalises_once():
@@ -379,10 +379,10 @@ def test_track4world_contract_violations_are_named_errors():
 
 
 def test_track4world_paths_checked_at_plan_time(tmp_path):
-    with pytest.raises(ValidationError, match="needs `repo:`"):
-        MotionTeacherParams(kind="track4world", checkpoint=Path("x"), da3_snapshot=Path("y"))
+    with pytest.raises(ValidationError, match="repo\n  Field required"):
+        Track4WorldTeacherParams(checkpoint=Path("x"), da3_snapshot=Path("y"))
     repo = tmp_path / "Track4World"
-    p = MotionTeacherParams(kind="track4world", repo=repo, checkpoint=tmp_path / "t.pth", da3_snapshot=tmp_path / "da3")
+    p = Track4WorldTeacherParams(repo=repo, checkpoint=tmp_path / "t.pth", da3_snapshot=tmp_path / "da3")
     with pytest.raises(ConfigError, match="not a Track4World checkout"):
         check_paths(p)
     (repo / "track4world" / "nets").mkdir(parents=True)
@@ -456,9 +456,9 @@ def test_factory_builds_the_real_kinds_and_checks_the_checkpoint(tmp_path):
     from focal_prep.teachers import make_geometry_teacher, make_motion_teacher
 
     with pytest.raises(ConfigError, match="not found"):
-        make_geometry_teacher(GeometryTeacherParams(kind="vggt", checkpoint=tmp_path / "none.pt", device="cpu"))
+        make_geometry_teacher(VGGTTeacherParams(checkpoint=tmp_path / "none.pt", device="cpu"))
     with pytest.raises(ConfigError, match="not a Track4World checkout"):
-        make_motion_teacher(MotionTeacherParams(kind="track4world", repo=tmp_path, checkpoint=tmp_path / "t.pth", da3_snapshot=tmp_path, device="cpu"))
+        make_motion_teacher(Track4WorldTeacherParams(repo=tmp_path, checkpoint=tmp_path / "t.pth", da3_snapshot=tmp_path, device="cpu"))
 
 
 # ----------------------------------------------------------------------------- on a GPU (scripts/gpu_check.sh)
@@ -540,5 +540,5 @@ def test_teacher_paths_resolve_against_the_config_folder():
     cfg = SimpleNamespace(path=lambda p: p if p.is_absolute() else Path("/runs/a") / p)
     p = with_resolved_paths(motion_params(), cfg)
     assert (p.repo, p.checkpoint, p.da3_snapshot) == (Path("/runs/a/t4w"), Path("/runs/a/t4w.pth"), Path("/runs/a/da3"))
-    ref = MotionTeacherParams()
+    ref = DISFlowTeacherParams()
     assert with_resolved_paths(ref, cfg) is ref  # nothing to resolve

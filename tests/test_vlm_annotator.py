@@ -33,7 +33,7 @@ GT = {int(k): v for k, v in json.loads((DEMO / "ground_truth.json").read_text())
 
 def write_config(tmp: Path, vlm: dict, review: bool = False, **annotate) -> Path:
     """A run config over the shipped robosuite demo, outputs under ``tmp``."""
-    ann = {"annotator": "vlm", "vlm": vlm, **annotate}
+    ann = {"annotator": "vlm", **vlm, **annotate}
     if review:
         ann["review"] = "review.json"
     cfg = {"dataset": {"root": str(DEMO / "dataset")}, "tasks": str(REPO / "manifests" / "demo" / "robosuite_tasks.yaml"),
@@ -224,12 +224,12 @@ def test_unreachable_server_wrong_model_missing_key(demo, tmp_path, monkeypatch)
 def test_config_errors_name_the_field(tmp_path, demo):
     from focal_prep.engine import build_plan
 
-    with pytest.raises(ConfigError, match="vlm: Value error, backend 'openai' needs `base_url`"):
+    with pytest.raises(ConfigError, match="stages.annotate: Value error, backend 'openai' needs `base_url`"):
         load_run_config(write_config(tmp_path / "a", {"model": "m", "views": ["image"]}))
     with pytest.raises(ConfigError, match="api_key_env is the NAME"):
         load_run_config(write_config(tmp_path / "b", {"model": "m", "base_url": "http://127.0.0.1:9/v1", "views": ["image"], "api_key_env": "sk-abc123!"}))
     cfg = load_run_config(write_config(tmp_path / "c", {"model": "m", "base_url": "http://127.0.0.1:9/v1", "views": ["image", "top_cam"]}))
-    with pytest.raises(ConfigError, match=r"vlm.views: \['top_cam'\] are not cameras"):
+    with pytest.raises(ConfigError, match=r"stages.annotate.views: \['top_cam'\] are not cameras"):
         build_plan(cfg, until="annotate", all_episodes=list(demo[2].values()))
 
 

@@ -96,22 +96,12 @@ def validate_record(rec: AnnotationRecord, task: TaskSpec, file: str | None = No
         raise DataError(f"annotation ends at frame {rec.subtasks[-1].end}, the episode at {rec.length - 1}", file=file, episode=ep)
 
 
-# annotator -> ("module:Class", the AnnotateParams field with its parameters or None). A new
-# annotator is one module with a class built by ``from_params(its params, run config)``.
-ANNOTATORS: dict[str, tuple[str, str]] = {
-    "manual": ("focal_prep.annotators.manual:ManualAnnotator", "manual"),
-    "gripper-events": ("focal_prep.annotators.gripper_events:GripperEventsAnnotator", "gripper_events"),
-    "vlm": ("focal_prep.annotators.vlm:VLMAnnotator", "vlm"),
-}
-
-
+# The registry (name -> config class + "module:Class") is ``focal_prep.config.ANNOTATORS``: a
+# new annotator is one module with a class built by ``from_params(its params, run config)``,
+# one config class and one registry line there.
 def make_annotator(params: Any, config: Any) -> Annotator:
     """This process's annotator for ``params`` (a backend caches what is costly to build: a
     manual file is parsed once per version, a model loaded once per process)."""
-    import importlib
+    from ..config import ANNOTATORS
 
-    if params.annotator not in ANNOTATORS:
-        raise ValueError(f"unknown annotator {params.annotator!r} (annotators: {sorted(ANNOTATORS)})")
-    path, field = ANNOTATORS[params.annotator]
-    mod, _, cls = path.partition(":")
-    return getattr(importlib.import_module(mod), cls).from_params(getattr(params, field), config)
+    return ANNOTATORS.implementation(params).from_params(params, config)

@@ -57,7 +57,7 @@ class GripperEventsAnnotator:
         return cls(params)
 
     def identity(self) -> dict[str, Any]:
-        return {"kind": "gripper-events", "model": None, "prompt_version": None, "params": self.p.model_dump(mode="json")}
+        return {"kind": "gripper-events", "model": None, "prompt_version": None, "params": self.p.model_dump(mode="json", include=set(GripperEventsParams.model_fields))}
 
     def episode_inputs(self, episode: EpisodeInfo, task: TaskSpec) -> dict[str, Any]:
         return {}  # the episode's own content (its state column) is all it reads

@@ -46,7 +46,8 @@ def _reference(cfg: RunConfig, ground_truth: str | None, episodes: list[int]) ->
     from .gripper_events import GripperEventsAnnotator
 
     p = cfg.stages.annotate
-    gp = (p.vlm.gripper if p is not None and p.vlm is not None and p.vlm.gripper else None) or (p.gripper_events if p is not None else GripperEventsParams())
+    # the annotator's own gripper signal: a VLM's snapping signal, the gripper-events annotator's params
+    gp = getattr(p, "gripper", None) or (p if isinstance(p, GripperEventsParams) else GripperEventsParams())
     src = source_for(cfg)
     ann = GripperEventsAnnotator(gp)
     ref = {}
@@ -125,8 +126,10 @@ def _write_sheets(cfg: RunConfig, anns: dict[int, tuple[AnnotationRecord, bool]]
     from ..sources import source_for
     from .contact_sheet import make_tiles, sample_frame_indices, write_review_png
 
+    from ..config import VLMAnnotatorParams
+
     p = cfg.stages.annotate
-    v = p.vlm if p is not None else None
+    v = p if isinstance(p, VLMAnnotatorParams) else None
     views = list(v.views) if v else [cfg.views.motion]
     src = source_for(cfg)
     out = cfg.path(cfg.output_root) / "review"

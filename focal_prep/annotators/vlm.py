@@ -57,11 +57,11 @@ ROBOT_WORDS = {"robot", "gripper", "grippers", "arm", "arms", "end-effector", "e
 def load_prompt(name: str) -> tuple[str, str]:
     """(template text, its SHA-256) of ``prompts/<name>.txt``."""
     if not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
-        raise ConfigError(f"stages.annotate.vlm.prompt: {name!r} is not a prompt name")
+        raise ConfigError(f"stages.annotate.prompt: {name!r} is not a prompt name")
     f = resources.files(__package__) / "prompts" / f"{name}.txt"
     if not f.is_file():
         have = sorted(p.name[:-4] for p in (resources.files(__package__) / "prompts").iterdir() if p.name.endswith(".txt"))
-        raise ConfigError(f"stages.annotate.vlm.prompt: no prompt template {name!r} (have {have})")
+        raise ConfigError(f"stages.annotate.prompt: no prompt template {name!r} (have {have})")
     data = f.read_bytes()
     return data.decode(), sha256_bytes(data)
 
@@ -294,7 +294,7 @@ class VLMAnnotator:
         for ep in episodes:
             missing = [v for v in self.p.views if v not in ep.cameras]
             if missing:
-                raise ConfigError(f"stages.annotate.vlm.views: {missing} are not cameras of the dataset (episode {ep.episode_index} has {sorted(ep.cameras)})")
+                raise ConfigError(f"stages.annotate.views: {missing} are not cameras of the dataset (episode {ep.episode_index} has {sorted(ep.cameras)})")
 
     def sampled_frames(self, episode: EpisodeInfo) -> list[int]:
         return sample_frame_indices(episode.length, episode.fps, self.p.sample_fps, self.p.max_frames)
@@ -333,7 +333,7 @@ class VLMAnnotator:
     def contact_sheets(self, source: DatasetSource, episode: EpisodeInfo, frames: list[int]):
         missing = [v for v in self.p.views if v not in episode.cameras]
         if missing:
-            raise DataError(f"views {missing} (stages.annotate.vlm.views) are not cameras of the dataset (it has {sorted(episode.cameras)})", episode=episode.episode_index)
+            raise DataError(f"views {missing} (stages.annotate.views) are not cameras of the dataset (it has {sorted(episode.cameras)})", episode=episode.episode_index)
         views = {v: source.frames(episode, v) for v in self.p.views}
         tiles = make_tiles(views, frames, self.p.tile_size)
         return tiles, pack_sheets(tiles, self.p.tiles_per_sheet, self.p.sheet_columns)

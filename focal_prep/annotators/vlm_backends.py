@@ -55,8 +55,11 @@ def _png_data_uri(image: "Image.Image") -> str:
     return "data:image/png;base64," + base64.b64encode(png_bytes(image)).decode()
 
 
-def _missing_extra(what: str) -> ConfigError:
-    return ConfigError(f"the vlm annotator's {what} is not installed: pip install 'focal-prep[vlm]'")
+def _missing_extra(module: str) -> ConfigError:
+    from ..components import missing_extra_error
+    from ..config import ANNOTATORS
+
+    return missing_extra_error("stages.annotate.backend", ANNOTATORS, "vlm", [module])
 
 
 class OpenAIBackend:
@@ -64,14 +67,14 @@ class OpenAIBackend:
         try:
             import openai
         except ImportError:
-            raise _missing_extra("openai client") from None
+            raise _missing_extra("openai") from None
         if not params.base_url:
-            raise ConfigError("stages.annotate.vlm.base_url: the openai backend needs the server's URL (e.g. http://127.0.0.1:8000/v1)")
+            raise ConfigError("stages.annotate.base_url: the openai backend needs the server's URL (e.g. http://127.0.0.1:8000/v1)")
         key = "EMPTY"  # local servers accept any key
         if params.api_key_env:
             key = os.environ.get(params.api_key_env, "")
             if not key:
-                raise ConfigError(f"stages.annotate.vlm.api_key_env: environment variable {params.api_key_env!r} is not set (it must hold the API key)")
+                raise ConfigError(f"stages.annotate.api_key_env: environment variable {params.api_key_env!r} is not set (it must hold the API key)")
         self.p = params
         self._openai = openai
         self.client = openai.OpenAI(base_url=params.base_url, api_key=key, timeout=params.timeout_s, max_retries=params.max_retries)
@@ -129,9 +132,9 @@ class TransformersBackend:
         try:
             import transformers  # noqa: F401
         except ImportError:
-            raise _missing_extra("transformers backend") from None
+            raise _missing_extra("transformers") from None
         if not Path(model_dir).is_dir():
-            raise ConfigError(f"stages.annotate.vlm.model: {model_dir} is not a local model folder (from_pretrained layout)")
+            raise ConfigError(f"stages.annotate.model: {model_dir} is not a local model folder (from_pretrained layout)")
         from ..hashing import checkpoint_sha256
 
         self.p = params

@@ -256,8 +256,8 @@ def run_config(output_root: str = "out", release: str = "synthetic-demo") -> dic
         "clip_frames": 10,
         "output_root": output_root,
         "stages": {
-            "annotate": {"annotator": "manual", "manual": {"path": "ground_truth.json"}},
-            "masks": {"source": "sim", "sim": {"sidecar": "sidecar"}},
+            "annotate": {"annotator": "manual", "path": "ground_truth.json"},
+            "masks": {"source": "sim", "sidecar": "sidecar"},
             "motion": {"teacher": {"flow_size": 210}},
             "release": {"name": release, "version": "1"},
         },

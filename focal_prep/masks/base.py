@@ -15,6 +15,8 @@ class MaskSource(Protocol):
     thresholds), ``episode_inputs`` what one episode's depends on besides its own content
     (e.g. its sidecar file's hash); ``check`` runs at plan time, before any unit."""
 
+    makes_masks: bool = True  # False for `source: none` (empty masks, nothing per episode)
+
     def identity(self) -> dict[str, Any]:
         """What produced the masks (kind, model or sidecar hash) for provenance and fingerprints."""
         ...
@@ -33,22 +35,12 @@ class MaskSource(Protocol):
         ...
 
 
-# source -> ("module:Class", the MasksParams field that holds its parameters). A new mask source
-# is one module with a class built by ``from_params(its params, run config)``, one config class
-# and one line here.
-MASK_SOURCES: dict[str, tuple[str, str]] = {
-    "sim": ("focal_prep.masks.sim:SimSidecarSource", "sim"),
-    "replay": ("focal_prep.masks.replay:ReplaySource", "replay"),
-    "grounded-sam2": ("focal_prep.masks.grounded_sam2:GroundedSam2Source", "grounded_sam2"),
-    "sam3": ("focal_prep.masks.sam3:Sam3Source", "sam3"),
-}
+# The registry (name -> config class + "module:Class") is ``focal_prep.config.MASK_SOURCES``:
+# a new mask source is one module with a class built by ``from_params(its params, run
+# config)``, one config class and one registry line there.
+from ..config import MASK_SOURCES  # noqa: E402
 
 
 def make_mask_source(params: Any, config: Any) -> MaskSource:
-    import importlib
-
-    if params.source not in MASK_SOURCES:
-        raise ValueError(f"mask source {params.source!r} has no masks to produce (sources: {sorted(MASK_SOURCES)})")
-    path, field = MASK_SOURCES[params.source]
-    mod, _, cls = path.partition(":")
-    return getattr(importlib.import_module(mod), cls).from_params(getattr(params, field), config)
+    """The configured mask source (its module is imported now)."""
+    return MASK_SOURCES.implementation(params).from_params(params, config)

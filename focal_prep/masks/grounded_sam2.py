@@ -34,11 +34,13 @@ from .tracking import AssociationParams, Detection, Prompt, QAParams, episode_tr
 ALGORITHM = "keyframe-association@1"
 
 
-def require_transformers() -> None:
-    try:
-        import transformers  # noqa: F401
-    except ImportError:
-        raise ConfigError("mask sources 'grounded-sam2' and 'sam3' need transformers: pip install 'focal-prep[segment]'") from None
+def require_transformers(params: Any) -> None:
+    """The central missing-extra check (``focal_prep.components``), also where a source is
+    built outside a plan."""
+    from ..components import require_installed
+    from ..config import MASK_SOURCES
+
+    require_installed("stages.masks.source", MASK_SOURCES, params)
 
 
 def check_model_folder(path: Path, what: str) -> None:
@@ -105,15 +107,14 @@ class GroundedSam2Source:
         return {"phrases": dict(zip(task.entities, phrases_for(list(task.entities), task)))} if task is not None else {}
 
     def check(self, episodes: list[EpisodeInfo]) -> None:
-        require_transformers()
-        check_model_folder(self.detector_dir, "stages.masks.grounded_sam2.detector")
-        check_model_folder(self.segmenter_dir, "stages.masks.grounded_sam2.segmenter")
+        require_transformers(self.p)
+        check_model_folder(self.detector_dir, "stages.masks.detector")
+        check_model_folder(self.segmenter_dir, "stages.masks.segmenter")
 
     # -- models ------------------------------------------------------------------------------
     def _models(self):
         from ..engine.models import shared_model, worker_device
 
-        require_transformers()
         self.check([])
         device = worker_device(self.p.device)
         key = {"kind": "grounded-sam2", "detector": str(self.detector_dir), "segmenter": str(self.segmenter_dir), "device": device, "dtype": self.p.dtype}

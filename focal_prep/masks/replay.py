@@ -45,7 +45,10 @@ def _mujoco():
     try:
         import mujoco
     except ImportError:
-        raise ConfigError("the replay mask source needs mujoco: pip install 'focal-prep[replay]'") from None
+        from ..components import missing_extra_error
+        from ..config import MASK_SOURCES
+
+        raise missing_extra_error("stages.masks.source", MASK_SOURCES, "replay", ["mujoco"]) from None
     return mujoco
 
 
@@ -58,7 +61,7 @@ def resolve_search_folder(entry: str, base: Path | None) -> Path:
         name, _, sub = entry[len("package:"):].partition("/")
         spec = importlib.util.find_spec(name)
         if spec is None or not spec.submodule_search_locations:
-            raise ConfigError(f"replay.asset_paths: package {name!r} is not installed")
+            raise ConfigError(f"stages.masks.asset_paths: package {name!r} is not installed")
         return Path(list(spec.submodule_search_locations)[0]) / sub
     p = Path(entry)
     return p if p.is_absolute() or base is None else (base / p).resolve()
@@ -144,7 +147,7 @@ def body_entity(model, entities: dict[str, list[str]]) -> tuple[np.ndarray, dict
             if any(name.startswith(p) for p in prefixes):
                 if own[b]:
                     other = list(entities)[own[b] - 1]
-                    raise ConfigError(f"replay.entities: body {name!r} matches both {other!r} and {e!r}")
+                    raise ConfigError(f"stages.masks.entities: body {name!r} matches both {other!r} and {e!r}")
                 own[b] = i + 1
                 counts[e] += 1
     label = np.zeros(model.nbody, np.int64)
@@ -157,7 +160,7 @@ def body_entity(model, entities: dict[str, list[str]]) -> tuple[np.ndarray, dict
 def entity_lut(model, entities: dict[str, list[str]], *, file: str, episode: int | None) -> np.ndarray:
     """geom id + 1 -> entity index + 1 (uint8; index 0 is "no geom")."""
     if len(entities) > 255:
-        raise ConfigError("replay.entities: at most 255 entities")
+        raise ConfigError("stages.masks.entities: at most 255 entities")
     label, counts = body_entity(model, entities)
     empty = [e for e, n in counts.items() if n == 0]
     if empty:
@@ -263,7 +266,7 @@ class ReplaySource:
     def identity(self) -> dict[str, Any]:
         from importlib import metadata
 
-        p = self.params.model_dump(mode="json")
+        p = self.params.own_params()  # without `source` and the masks stage's shared fields
         return {"kind": "replay", "params": p, "mujoco": metadata.version("mujoco") if importlib.util.find_spec("mujoco") else None}
 
     def episode_inputs(self, episode: EpisodeInfo, task: Any = None) -> dict[str, Any]:
@@ -358,10 +361,10 @@ class ReplaySource:
         check_state_width(model, raw.states, file=raw.file, episode=ep)
         unknown_views = [v for v in views if v not in p.cameras]
         if unknown_views:
-            raise ConfigError(f"replay.cameras names no MuJoCo camera for view {unknown_views[0]!r}")
+            raise ConfigError(f"stages.masks.cameras names no MuJoCo camera for view {unknown_views[0]!r}")
         unknown = [e for e in entities if e not in p.entities]
         if unknown:
-            raise ConfigError(f"replay.entities has no body prefixes for entity {unknown[0]!r} (the task manifest names it)")
+            raise ConfigError(f"stages.masks.entities has no body prefixes for entity {unknown[0]!r} (the task manifest names it)")
         for v in views:
             camera_id(model, p.cameras[v], file=raw.file, episode=ep)
         T, S, off = episode.length, len(raw.states), p.alignment.offset
@@ -373,11 +376,11 @@ class ReplaySource:
         align_view = p.alignment.view or (views[0] if views else None)
         do_align = p.alignment.enabled and align_view is not None
         if do_align and align_view not in episode.cameras:
-            raise ConfigError(f"replay.alignment.view {align_view!r} is not a camera of the dataset")
+            raise ConfigError(f"stages.masks.alignment.view {align_view!r} is not a camera of the dataset")
         if do_align and align_view not in sizes:
             sizes[align_view] = (episode.cameras[align_view].height, episode.cameras[align_view].width)
             if align_view not in p.cameras:
-                raise ConfigError(f"replay.cameras names no MuJoCo camera for the alignment view {align_view!r}")
+                raise ConfigError(f"stages.masks.cameras names no MuJoCo camera for the alignment view {align_view!r}")
         r_lo, r_hi = (max(0, lo - p.alignment.max_offset), min(S, hi + p.alignment.max_offset)) if do_align else (lo, hi)
         labels = {v: np.zeros((T, *sizes[v]), np.uint8) for v in views}
         orient = ORIENTATIONS[p.orientation]

@@ -57,8 +57,8 @@ class Sam3Source:
         return {"phrases": dict(zip(task.entities, phrases_for(list(task.entities), task)))} if task is not None else {}
 
     def check(self, episodes: list[EpisodeInfo]) -> None:
-        require_transformers()
-        check_model_folder(self.model_dir, "stages.masks.sam3.model")
+        require_transformers(self.p)
+        check_model_folder(self.model_dir, "stages.masks.model")
 
     def _models(self):
         from ..engine.models import shared_model, worker_device

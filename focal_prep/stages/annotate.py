@@ -15,7 +15,8 @@ from typing import Any
 from ..annotators import AnnotationRecord, make_annotator
 from ..annotators.base import Subtask
 from ..atomic import write_json_atomic
-from ..config import RunConfig
+from ..components import require_installed
+from ..config import ANNOTATORS, RunConfig
 from ..engine import Stage, UnitContext
 from ..errors import DataError
 from ..hashing import sha256_json
@@ -36,6 +37,7 @@ class AnnotateStage(Stage):
         """Plan time: what the annotator's config names exists (e.g. the VLM's views)."""
         p = config.stages.annotate
         if p is not None:
+            require_installed("stages.annotate.annotator", ANNOTATORS, p)  # before the annotator's module is imported
             ann = make_annotator(p, config)
             if hasattr(ann, "check"):
                 ann.check(episodes)

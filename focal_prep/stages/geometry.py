@@ -13,7 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from ..config import RunConfig
+from ..components import require_installed
+from ..config import GEOMETRY_TEACHERS, RunConfig
 from ..engine import Stage, UnitContext
 from ..errors import DataError
 from ..teachers import geometry_teacher_identity, make_geometry_teacher
@@ -31,10 +32,10 @@ class GeometryStage(Stage):
         return {"teacher": geometry_teacher_identity(with_resolved_paths(p.teacher, config)), "views": list(config.views.geometry)}
 
     def code_modules(self, config: RunConfig) -> list[str]:
-        from ..teachers.base import GEOMETRY_TEACHERS
+        return [type(self).__module__, GEOMETRY_TEACHERS.backend_of(config.stages.geometry.teacher).module]
 
-        kind = config.stages.geometry.teacher.kind
-        return [type(self).__module__] + ([GEOMETRY_TEACHERS[kind].partition(":")[0]] if kind in GEOMETRY_TEACHERS else [])
+    def check(self, config: RunConfig, episodes) -> None:
+        require_installed("stages.geometry.teacher.kind", GEOMETRY_TEACHERS, config.stages.geometry.teacher)
 
     def run(self, ctx: UnitContext) -> dict[str, Any]:
         ep = ctx.episode

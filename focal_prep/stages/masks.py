@@ -16,7 +16,8 @@ from typing import Any
 import numpy as np
 
 from ..atomic import write_json_atomic
-from ..config import RunConfig
+from ..components import require_installed
+from ..config import MASK_SOURCES, RunConfig
 from ..engine import Stage, UnitContext
 from ..masks import EpisodeMasks, make_mask_source
 from ..math.atoms import MAX_ENTITIES
@@ -33,19 +34,15 @@ class MasksStage(Stage):
 
     def params(self, config: RunConfig) -> dict[str, Any]:
         p = config.stages.masks
-        ident = {"kind": "none"} if p.source == "none" else make_mask_source(p, config).identity()
-        return {"source": ident, "views": self.views(config), "near_full_fraction": p.near_full_fraction}
+        return {"source": make_mask_source(p, config).identity(), "views": self.views(config), "near_full_fraction": p.near_full_fraction}
 
     def code_modules(self, config: RunConfig) -> list[str]:
-        from ..masks.base import MASK_SOURCES
-
-        src = MASK_SOURCES.get(config.stages.masks.source)
-        return [type(self).__module__] + ([src[0].partition(":")[0]] if src else [])
+        return [type(self).__module__, MASK_SOURCES.backend_of(config.stages.masks).module]
 
     def check(self, config: RunConfig, episodes) -> None:
         p = config.stages.masks
-        if p.source != "none":
-            make_mask_source(p, config).check(episodes)
+        require_installed("stages.masks.source", MASK_SOURCES, p)  # before the source's module is imported
+        make_mask_source(p, config).check(episodes)
 
     def unit_inputs(self, config: RunConfig, episode) -> dict[str, Any]:
         p = config.stages.masks
@@ -56,9 +53,9 @@ class MasksStage(Stage):
         except DataError:
             entities = None  # the unit fails with the named error when it runs
         out: dict[str, Any] = {"entities": entities}
-        if p.source != "none":
-            if "_source" not in self.__dict__:  # one source object for the whole plan
-                self._source = make_mask_source(p, config)
+        if "_source" not in self.__dict__:  # one source object for the whole plan
+            self._source = make_mask_source(p, config)
+        if getattr(self._source, "makes_masks", True):
             try:
                 task = self._tasks.spec(episode) if config.tasks is not None else None
             except DataError:
@@ -74,11 +71,12 @@ class MasksStage(Stage):
             raise DataError(f"the task has {len(entities)} entities; at most {MAX_ENTITIES} are supported", episode=ep.episode_index, field="entities")
         views = ctx.params["views"]
         p = cfg.stages.masks
-        if p.source == "none" or not entities:
+        source = make_mask_source(p, cfg)
+        if not getattr(source, "makes_masks", True) or not entities:
             masks = EpisodeMasks(ep.length, {v: (ep.cameras[v].height, ep.cameras[v].width) for v in views})
         else:
             task = task_spec_for(cfg, ep) if cfg.tasks is not None else None  # detection phrases for open-vocabulary sources
-            masks = make_mask_source(p, cfg).episode_masks(ctx.source, ep, views, entities, task)
+            masks = source.episode_masks(ctx.source, ep, views, entities, task)
         masks.entities = list(entities)
         masks.save(ctx.out_dir / MASKS_FILE)
         qa = mask_qa(masks, views, entities, p.near_full_fraction)
@@ -87,7 +85,7 @@ class MasksStage(Stage):
                 qa.setdefault(v, {}).setdefault(e, {})["source"] = q
         write_json_atomic(ctx.out_dir / "qa.json", qa)
         never = [f"{v}/{e}" for v, per in qa.items() for e, q in per.items() if q.get("empty_rate") == 1.0]
-        if never and p.source != "none":
+        if never and getattr(source, "makes_masks", True):
             ctx.log.warning("entities never visible: %s (their masks are empty in every frame of that view)", ", ".join(never))
         return {"entities": entities, "flags": sum(len(q.get("near_full_frames", [])) for v in qa.values() for q in v.values()), "never_visible": never}
 

@@ -13,7 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from ..config import RunConfig
+from ..components import require_installed
+from ..config import MOTION_TEACHERS, RunConfig
 from ..engine import Stage, UnitContext
 from ..math.schedule import clip_complete, clip_frames
 from ..teachers import make_motion_teacher, motion_teacher_identity
@@ -31,10 +32,10 @@ class MotionStage(Stage):
         return {"teacher": motion_teacher_identity(with_resolved_paths(p.teacher, config)), "view": config.views.motion, "horizon": config.horizon, "clip_frames": config.clip_frames}
 
     def code_modules(self, config: RunConfig) -> list[str]:
-        from ..teachers.base import MOTION_TEACHERS
+        return [type(self).__module__, MOTION_TEACHERS.backend_of(config.stages.motion.teacher).module]
 
-        kind = config.stages.motion.teacher.kind
-        return [type(self).__module__] + ([MOTION_TEACHERS[kind].partition(":")[0]] if kind in MOTION_TEACHERS else [])
+    def check(self, config: RunConfig, episodes) -> None:
+        require_installed("stages.motion.teacher.kind", MOTION_TEACHERS, config.stages.motion.teacher)
 
     def run(self, ctx: UnitContext) -> dict[str, Any]:
         ep = ctx.episode

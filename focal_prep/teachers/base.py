@@ -54,30 +54,14 @@ class MotionTeacher(Protocol):
     def identity(self) -> dict[str, Any]: ...
 
 
-# kind -> "module:Class". A new teacher is one module with one class (and its config fields).
-GEOMETRY_TEACHERS = {
-    "patch-stats-reference": "focal_prep.teachers.reference:PatchStatsGeometryTeacher",
-    "vggt": "focal_prep.teachers.vggt:VGGTGeometryTeacher",
-}
-MOTION_TEACHERS = {
-    "dis-flow-reference": "focal_prep.teachers.reference:DISFlowMotionTeacher",
-    "track4world": "focal_prep.teachers.track4world:Track4WorldMotionTeacher",
-}
-NOT_BUILT: dict[str, str] = {}  # kind -> what is missing, for kinds the config accepts but no module implements yet
+# The registries (kind -> config class + "module:Class") are ``focal_prep.config``'s
+# GEOMETRY_TEACHERS and MOTION_TEACHERS: a new teacher is one module with one class, one config
+# class and one registry line there.
+from ..config import GEOMETRY_TEACHERS, MOTION_TEACHERS  # noqa: E402
 
 
-def _teacher_class(registry: dict[str, str], params: Any) -> type:
-    import importlib
-
-    path = registry.get(params.kind)
-    if path is None:
-        if params.kind in NOT_BUILT:
-            from ..errors import ConfigError
-
-            raise ConfigError(f"teacher kind {params.kind!r}: {NOT_BUILT[params.kind]} is not built yet; use one of {sorted(registry)}")
-        raise ValueError(f"unknown teacher {params.kind!r}")
-    mod, _, cls = path.partition(":")
-    return getattr(importlib.import_module(mod), cls)
+def _teacher_class(registry: Any, params: Any) -> type:
+    return registry.implementation(params)
 
 
 def geometry_teacher_identity(params: Any) -> dict[str, Any]:
@@ -119,11 +103,10 @@ def teacher_features(teacher: Any, batch: np.ndarray) -> Any:
     return teacher.forward(teacher.prepare(batch))
 
 
-TEACHER_PATH_FIELDS = ("checkpoint", "repo", "da3_snapshot")
-
-
 def with_resolved_paths(params: Any, config: Any) -> Any:
-    """A copy of teacher ``params`` whose local paths are resolved against the run config's
-    folder (``RunConfig.path``): the adapters open paths as given."""
-    update = {k: config.path(v) for k in TEACHER_PATH_FIELDS if getattr(params, k, None) is not None for v in [getattr(params, k)]}
+    """A copy of teacher ``params`` whose local paths (every ``Path`` field) are resolved
+    against the run config's folder (``RunConfig.path``): the adapters open paths as given."""
+    from pathlib import Path
+
+    update = {k: config.path(v) for k, v in params if isinstance(v, Path)}
     return params.model_copy(update=update) if update else params

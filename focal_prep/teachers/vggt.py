@@ -34,11 +34,12 @@ LAYER = (
     "global-attention tokens, raw, no final norm); tokens [patch_start_idx:] (5 = 1 camera + 4 register "
     "dropped), row-major rows x cols"
 )
-INSTALL = (
-    "the VGGT teacher needs the `vggt` package, which is on no package index: install it from its git "
-    "source, e.g. `pip install 'focal-prep[vggt]' && pip install git+https://github.com/facebookresearch/vggt` "
-    "(or `pip install -e <your vggt checkout>`); see README 'Real teachers'"
-)
+def _missing_vggt() -> ConfigError:
+    """The central missing-extra error (plan time checks it first: ``focal_prep.components``)."""
+    from ..components import missing_extra_error
+    from ..config import GEOMETRY_TEACHERS
+
+    return missing_extra_error("stages.geometry.teacher.kind", GEOMETRY_TEACHERS, "vggt", ["vggt"])
 _HEADS = ("camera_head", "point_head", "depth_head", "track_head")
 
 
@@ -47,7 +48,7 @@ def vggt_code_sha256() -> str:
     without importing it; a missing package is the ConfigError that says how to install it."""
     spec = importlib.util.find_spec("vggt")
     if spec is None or not spec.submodule_search_locations:
-        raise ConfigError(INSTALL)
+        raise _missing_vggt()
     root = Path(list(spec.submodule_search_locations)[0])
     files = sorted([root / "models" / "aggregator.py", *(root / "layers").glob("*.py")])
     return sha256_json([[f.relative_to(root).as_posix(), sha256_file(f)] for f in files if f.is_file()])
@@ -116,7 +117,7 @@ def load_vggt(checkpoint: Path, device: str) -> Any:
     try:
         from vggt.models.vggt import VGGT
     except ImportError as e:
-        raise ConfigError(f"{INSTALL} (import failed: {e})") from None
+        raise ConfigError(f"{_missing_vggt()} (import failed: {e})") from None
     sd, kwargs = read_vggt_checkpoint(checkpoint)
     params = inspect.signature(VGGT.__init__).parameters
     kwargs.update({f"enable_{h.split('_')[0]}": False for h in _HEADS if f"enable_{h.split('_')[0]}" in params})
@@ -163,8 +164,6 @@ class VGGTGeometryTeacher:
     @classmethod
     def describe(cls, params: Any) -> dict[str, Any]:
         """The manifest identity, without loading the model (hashes files only)."""
-        if params.checkpoint is None:
-            raise ConfigError("stages.geometry.teacher: kind 'vggt' needs `checkpoint:`")
         ckpt = checkpoint_sha256(params.checkpoint)  # first: a missing checkpoint is the more specific error
         return {
             "model": "facebookresearch/vggt VGGT-1B aggregator (vggt.models.vggt.VGGT)",

@@ -16,10 +16,10 @@ split:
 stages:
   annotate:
     annotator: manual              # the scripted phases' ground truth; try `gripper-events` too
-    manual: {path: ../../demo/robosuite/ground_truth.json}
+    path: ../../demo/robosuite/ground_truth.json
   masks:
     source: sim
-    sim: {sidecar: ../../demo/robosuite/sidecar}
+    sidecar: ../../demo/robosuite/sidecar
   geometry:
     teacher: {kind: patch-stats-reference, mode: crop}
     audit: {rows: [[0, 30]]}

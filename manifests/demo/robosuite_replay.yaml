@@ -17,19 +17,18 @@ split:
 stages:
   annotate:
     annotator: manual              # the scripted phases' ground truth; try `gripper-events` too
-    manual: {path: ../../demo/robosuite/ground_truth.json}
+    path: ../../demo/robosuite/ground_truth.json
   masks:
     source: replay
-    replay:
-      format: robomimic-hdf5
-      path: ../../demo/robosuite/raw/demo.hdf5
-      cameras: {image: agentview, wrist_image: robot0_eye_in_hand}
-      orientation: flipud           # MuJoCo renders bottom-up, the dataset stores top-down
-      entities: {red_cube: [cubeA_], green_cube: [cubeB_], blue_cube: [cubeC_]}
-      asset_paths: ["package:robosuite/models/assets"]
-      episode_map: index
-      kinematics: previous-substep  # robosuite drew each observation one physics substep behind the recorded state
-      alignment: {view: image, max_offset: 2}
+    format: robomimic-hdf5
+    path: ../../demo/robosuite/raw/demo.hdf5
+    cameras: {image: agentview, wrist_image: robot0_eye_in_hand}
+    orientation: flipud           # MuJoCo renders bottom-up, the dataset stores top-down
+    entities: {red_cube: [cubeA_], green_cube: [cubeB_], blue_cube: [cubeC_]}
+    asset_paths: ["package:robosuite/models/assets"]
+    episode_map: index
+    kinematics: previous-substep  # robosuite drew each observation one physics substep behind the recorded state
+    alignment: {view: image, max_offset: 2}
   geometry:
     teacher: {kind: patch-stats-reference, mode: crop}
     audit: {rows: [[0, 30]]}

@@ -16,10 +16,10 @@ split:
 stages:
   annotate:
     annotator: manual
-    manual: {path: ../../demo/synthetic/ground_truth.json}
+    path: ../../demo/synthetic/ground_truth.json
   masks:
     source: sim
-    sim: {sidecar: ../../demo/synthetic/sidecar}
+    sidecar: ../../demo/synthetic/sidecar
   geometry:
     teacher: {kind: patch-stats-reference, mode: crop}
     audit: {rows: [[0, 10]]}

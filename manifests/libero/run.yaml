@@ -19,7 +19,9 @@ on_bad_episode: exclude
 stages:
   annotate:
     annotator: gripper-events       # until the VLM annotator exists; LIBERO state[-2:] are the finger joints
-    gripper_events: {state_key: state, gripper_dims: [-2, -1], reduce: spread}
+    state_key: state
+    gripper_dims: [-2, -1]
+    reduce: spread
   masks:
     source: none                    # LIBERO datasets hold no masks: they come from replaying states in the simulator
   geometry:

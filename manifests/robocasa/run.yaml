@@ -19,7 +19,9 @@ on_bad_episode: exclude
 stages:
   annotate:
     annotator: gripper-events       # until the VLM annotator exists; set state_key/gripper_dims to the dataset's gripper joints
-    gripper_events: {state_key: observation.state, gripper_dims: [-2, -1], reduce: spread}
+    state_key: observation.state
+    gripper_dims: [-2, -1]
+    reduce: spread
   masks:
     source: none                    # RoboCasa masks come from replaying the states in `extras/` in the simulator
   geometry:

@@ -45,7 +45,8 @@ class ComponentParams(BaseModel):
     def own_params(self) -> dict[str, Any]:
         """This backend's own fields as JSON (without the discriminator and the kind's shared
         fields): what a backend's identity records, the same in flat and legacy configs."""
-        shared = {type(self).discriminator, *type(self)._common_base().model_fields}
+        base = type(self)._common_base()
+        shared = {type(self).discriminator, *(base.model_fields if base is not type(self) else ())}
         return self.model_dump(mode="json", exclude=shared)
 
 

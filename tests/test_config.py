@@ -34,7 +34,7 @@ def test_bad_values(tmp_path):
 
 def test_backend_needs_its_params(tmp_path):
     p = write(tmp_path, {**BASE, "stages": {"masks": {"source": "sim"}}})
-    with pytest.raises(ConfigError, match=r"stages.masks: Value error, source .sim. needs `sim: \{...\}`"):
+    with pytest.raises(ConfigError, match=r"run.yaml: stages.masks.sidecar: Field required$"):
         load_run_config(p)
 
 

@@ -111,7 +111,7 @@ def remap_assets(xml: str, folders: list[Path], *, file: str, episode: int | Non
     if missing:
         raise DataError(
             f"asset {missing[0]!r} not found in the search folders {[str(f) for f in folders]}"
-            + (f" ({len(missing) - 1} more missing)" if len(missing) > 1 else "") + "; add its folder to replay.asset_paths",
+            + (f" ({len(missing) - 1} more missing)" if len(missing) > 1 else "") + "; add its folder to stages.masks.asset_paths",
             file=file, episode=episode, field="model_file",
         )
     return ET.tostring(root, encoding="unicode")

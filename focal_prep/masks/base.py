@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Any, Protocol
 
+from ..config import MASK_SOURCES
 from ..sources import DatasetSource, EpisodeInfo
 from .storage import EpisodeMasks
 
@@ -38,7 +39,6 @@ class MaskSource(Protocol):
 # The registry (name -> config class + "module:Class") is ``focal_prep.config.MASK_SOURCES``:
 # a new mask source is one module with a class built by ``from_params(its params, run
 # config)``, one config class and one registry line there.
-from ..config import MASK_SOURCES  # noqa: E402
 
 
 def make_mask_source(params: Any, config: Any) -> MaskSource:

@@ -6,6 +6,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from ..config import GEOMETRY_TEACHERS, MOTION_TEACHERS
 from ..math.coverage import GridMap
 
 
@@ -57,7 +58,6 @@ class MotionTeacher(Protocol):
 # The registries (kind -> config class + "module:Class") are ``focal_prep.config``'s
 # GEOMETRY_TEACHERS and MOTION_TEACHERS: a new teacher is one module with one class, one config
 # class and one registry line there.
-from ..config import GEOMETRY_TEACHERS, MOTION_TEACHERS  # noqa: E402
 
 
 def _teacher_class(registry: Any, params: Any) -> type:

@@ -102,6 +102,9 @@ class _Scheduler:
         self.done_dirs: dict[str, dict[int | None, Any]] = {n: {} for n in plan.selected}
         self.fps: dict[str, dict[int | None, str]] = {n: {u.episode: u.fingerprint for u in plan.units[n]} for n in plan.selected}
         self.failed_eps: dict[int, str] = {}
+        # the excluded reason kept is the earliest stage's (plan order), whichever unit ends first
+        self.rank = {n: i for i, n in enumerate(plan.selected)}
+        self.excluded_rank: dict[int, int] = {}
         self.began: dict[str, float] = {}
         self.ep_info = plan.episode_info
         self.report.seconds_per_stage = {n: 0.0 for n in plan.selected}
@@ -147,7 +150,7 @@ class _Scheduler:
             if status == "cached":
                 self._resolve(key, "done", cached=True)
             elif status == "excluded":
-                self.report.excluded.setdefault(key[1], u.reason)
+                self._note_excluded(key, u.reason)
                 self._resolve(key, "excluded", reason=u.reason)
             else:
                 self._resolve(key, "skipped", reason=u.reason)
@@ -194,7 +197,9 @@ class _Scheduler:
         if ep is not None and ep in self.failed_eps:  # the episode failed elsewhere: don't spend on it
             self._block(key, f"upstream failed: {self.failed_eps[ep]}")
             return
-        if ep is not None and ep in self.report.excluded:
+        if ep is not None and ep in self.report.excluded and self.excluded_rank[ep] < self.rank[name]:
+            # excluded by an earlier stage; one after this one must not stop this unit, whose
+            # own exclusion (if any) is the reason that counts
             self._resolve(key, "excluded", reason=f"excluded upstream: {self.report.excluded[ep]}")
             return
         rec = self.store.load_record(name, u.unit, u.fingerprint)
@@ -230,7 +235,7 @@ class _Scheduler:
 
     def _from_record(self, key: Key, rec: dict) -> None:
         if rec.get("excluded"):
-            self.report.excluded[key[1]] = rec["excluded"]
+            self._note_excluded(key, rec["excluded"])
             self._resolve(key, "excluded", reason=rec["excluded"], cached=True)
         else:
             self._resolve(key, "done", cached=True)
@@ -247,7 +252,7 @@ class _Scheduler:
             log.debug("done in %.2fs", r.seconds, extra=extra)
             self._resolve(key, "done")
         elif r.status == "excluded":
-            self.report.excluded[r.episode] = r.message  # type: ignore[index]
+            self._note_excluded(key, r.message)
             log.warning("episode excluded: %s", r.message, extra=extra)
             self._resolve(key, "excluded", reason=r.message)
         else:
@@ -257,6 +262,13 @@ class _Scheduler:
             self._resolve(key, "failed", reason=r.message)
 
     # -- resolution
+
+    def _note_excluded(self, key: Key, reason: str) -> None:
+        """Record an excluded episode; an earlier stage's reason wins over a later one's."""
+        name, ep = key
+        if ep not in self.excluded_rank or self.rank[name] < self.excluded_rank[ep]:
+            self.excluded_rank[ep] = self.rank[name]
+            self.report.excluded[ep] = reason
 
     def _make_ready(self, key: Key) -> None:
         self.state[key] = "ready"
@@ -291,7 +303,7 @@ class _Scheduler:
                 if self.missing[d] == 0:
                     self._make_ready(d)
             elif outcome == "excluded":
-                self.report.excluded.setdefault(ep, reason)  # type: ignore[arg-type]
+                self._note_excluded(key, reason)
                 self._resolve(d, "excluded", reason=f"excluded upstream: {reason}")
             elif outcome == "failed" and d[1] is not None:
                 self._block(d, f"upstream failed: {self.failed_eps.get(ep, name)}")  # type: ignore[arg-type]

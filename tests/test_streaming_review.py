@@ -1,0 +1,98 @@
+"""Second reading of the streaming scheduler (runner._Scheduler) and its executors: cases the
+first tests did not cover."""
+
+from __future__ import annotations
+
+import gc
+import time
+from dataclasses import replace
+
+from focal_prep.config import load_run_config
+from focal_prep.engine import build_plan, run_plan
+from focal_prep.engine.executors import LocalProcessExecutor
+from focal_prep.engine.runner import RunReport, _task
+
+EXCLUDING = {"geometry": "tests.review_stages:ExcludingGeometry", "motion": "tests.review_stages:ExcludingMotion"}
+
+
+def _swap(plan, impls):
+    plan.specs = [s.model_copy(update={"impl": impls[s.name]}) if s.name in impls else s for s in plan.specs]
+    return plan
+
+
+def test_excluded_reason_does_not_depend_on_which_unit_ends_last(demo_copy):
+    """Geometry and motion of one episode both find it unusable, side by side. The reason
+    recorded (what a release writes in its manifest and rows) must be the one a rerun reports
+    and a one-worker run gives: the earliest stage's, not the last one to finish."""
+    cfg = load_run_config(demo_copy(on_bad_episode="exclude"))
+    assert run_plan(build_plan(cfg, until="masks"), progress=False).ok
+    first = run_plan(_swap(build_plan(cfg, until="motion"), EXCLUDING), LocalProcessExecutor(2), progress=False)
+    assert first.ok and set(first.excluded) == {0}, first.describe()
+    rerun = run_plan(_swap(build_plan(cfg, until="motion"), EXCLUDING), progress=False)
+    assert rerun.results == []  # everything cached or excluded
+    assert rerun.excluded == first.excluded
+    assert "geometry: bad frame" in first.excluded[0], first.excluded
+
+
+def _poll_all(ex, n, timeout=60.0):
+    out, deadline = [], time.monotonic() + timeout
+    while len(out) < n and time.monotonic() < deadline:
+        out += ex.poll(1.0)
+    return out
+
+
+def test_a_retried_unit_leaves_no_attempt_count_for_a_later_unit(demo_copy):
+    """LocalProcessExecutor counts worker deaths per task. A later task that Python allocates
+    where a finished, retried one was must start at attempt 1 and get its retry too."""
+    cfg = load_run_config(demo_copy())
+    plan = _swap(build_plan(cfg, until="ingest"), {"ingest": "tests.review_stages:DyingOnceIngest"})
+    spec = plan.spec("ingest")
+    u0, u1 = plan.units["ingest"]
+    store = plan.store
+
+    def task(u):
+        return _task(plan, spec, u, store.unit_dir("ingest", u.unit, u.fingerprint), plan.episode_info, {}, {}, RunReport())
+
+    ex = LocalProcessExecutor(1)
+    ex.start([spec])
+    try:
+        a = task(u0)
+        stale = id(a)
+        ex.submit(a)
+        [r0] = _poll_all(ex, 1)
+        assert r0.status == "ok", r0.message  # died once, retried in a fresh worker
+        template = task(u1)
+        del a
+        gc.collect()
+        keep = []
+        for _ in range(200_000):  # a new task object at the finished one's address
+            b = replace(template)
+            if id(b) == stale:
+                break
+            keep.append(b)
+        else:
+            raise AssertionError("CPython did not reuse the address (test cannot set up its case)")
+        ex.submit(b)
+        [r1] = _poll_all(ex, 1)
+        assert r1.status == "ok", r1.message  # its own first death is retried as well
+    finally:
+        ex.abort()
+
+
+def test_a_fully_cached_rerun_on_ray_needs_no_cluster(demo_copy, monkeypatch):
+    """Nothing to run: the Ray executor must not connect (the old executor returned at once;
+    `focal-prep run --executor ray` of a finished run must not need a cluster)."""
+    from focal_prep.engine import ray_executor
+
+    cfg = load_run_config(demo_copy())
+    assert run_plan(build_plan(cfg, until="ingest"), progress=False).ok
+    plan = build_plan(cfg, until="ingest")
+    assert all(u.status == "cached" for u in plan.units["ingest"])
+
+    def no_cluster(self):
+        raise AssertionError("connected to Ray with nothing to run")
+
+    monkeypatch.setattr(ray_executor.RayExecutor, "connect", no_cluster)
+    ex = ray_executor.RayExecutor(probe=False)
+    report = run_plan(plan, ex, progress=False)
+    assert report.ok and report.cached == {"ingest": 2}

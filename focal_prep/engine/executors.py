@@ -290,7 +290,7 @@ class LocalProcessExecutor(Executor):
         self._pool: ProcessPoolExecutor | None = None
         self._pending: dict[Any, UnitTask] = {}
         self._retry: deque[UnitTask] = deque()
-        self._attempts: dict[int, int] = {}
+        self._attempts: dict[tuple[str, str, str], int] = {}  # worker deaths per unit, until it is reported
 
     def start(self, specs: list[StageSpec]) -> None:
         self._pin_gpus = any(s.resources.gpus > 0 for s in specs)
@@ -317,7 +317,7 @@ class LocalProcessExecutor(Executor):
         if self._pool is None:
             self._pool = self._new_pool()
         try:
-            self._pending[self._pool.submit(run_unit_logged, task, self._attempts.get(id(task), 0) + 1)] = task
+            self._pending[self._pool.submit(run_unit_logged, task, self._attempts.get(_unit_key(task), 0) + 1)] = task
         except BrokenProcessPool:
             self._retry.append(task)  # resubmitted to a fresh pool by poll()
 
@@ -335,13 +335,15 @@ class LocalProcessExecutor(Executor):
             t = self._pending.pop(f)
             try:
                 results.append(f.result())
+                self._attempts.pop(_unit_key(t), None)
             except BrokenProcessPool as e:  # a worker died: every unit it held failed
                 broken = True
-                n = self._attempts.get(id(t), 0)
+                n = self._attempts.get(_unit_key(t), 0)
                 if n < self.retries:
-                    self._attempts[id(t)] = n + 1
+                    self._attempts[_unit_key(t)] = n + 1
                     self._retry.append(t)
                 else:
+                    self._attempts.pop(_unit_key(t), None)
                     ep = t.context.episode.episode_index if t.context.episode else None
                     results.append(UnitResult(t.spec.name, t.unit, ep, "failed", f"worker died (tried {n + 1} times): {type(e).__name__}: {e}", error_kind="worker"))
         if broken:
@@ -372,6 +374,12 @@ class LocalProcessExecutor(Executor):
         self._pool = None
         self._pending.clear()
         self._retry.clear()
+
+
+def _unit_key(task: UnitTask) -> tuple[str, str, str]:
+    """A unit's identity for retry counting (not ``id(task)``: Python reuses a freed task's
+    id for a later one, which then inherited its death count)."""
+    return (task.spec.name, task.unit, task.fingerprint)
 
 
 def _stop_pool(pool: ProcessPoolExecutor) -> None:

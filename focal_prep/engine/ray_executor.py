@@ -291,7 +291,9 @@ class RayExecutor(Executor):
 
     def start(self, specs: list[StageSpec]) -> None:
         """Connect, and check that one unit of every stage fits the cluster (a ConfigError
-        before any unit runs)."""
+        before any unit runs). Nothing to run (a finished run again): no cluster needed."""
+        if not specs:
+            return
         self.connect()
         self._cluster_res = self._cluster()
         self._specs = {s.name: s for s in specs}

@@ -96,3 +96,24 @@ def test_a_fully_cached_rerun_on_ray_needs_no_cluster(demo_copy, monkeypatch):
     ex = ray_executor.RayExecutor(probe=False)
     report = run_plan(plan, ex, progress=False)
     assert report.ok and report.cached == {"ingest": 2}
+
+
+def test_an_episode_excluded_earlier_fails_when_the_policy_is_now_fail(demo_copy):
+    """The planner marks a unit excluded under on_bad_episode 'exclude' to run again under
+    'fail' ("excluded earlier ..."). The runner must not take the old excluded record as the
+    answer: the run fails with the episode's error instead of passing with it excluded."""
+    import json
+
+    cfg = load_run_config(demo_copy(on_bad_episode="exclude"))
+    gt = cfg.path(cfg.stages.annotate.manual.path)
+    d = json.loads(gt.read_text())
+    d["episodes"]["1"][1]["start"] = 0  # goes backwards
+    gt.write_text(json.dumps(d))
+    first = run_plan(build_plan(cfg, until="annotate"), progress=False)
+    assert first.ok and list(first.excluded) == [1], first.describe()
+    strict = cfg.model_copy(update={"on_bad_episode": "fail"})
+    plan = build_plan(strict, until="annotate")
+    assert plan.unit("annotate", 1).status == "run" and "excluded earlier" in plan.unit("annotate", 1).reason
+    again = run_plan(plan, progress=False)
+    assert not again.ok and again.excluded == {}, again.describe()
+    assert [(r.stage, r.episode) for r in again.failures] == [("annotate", 1)] and "backwards" in again.failures[0].message

@@ -203,7 +203,7 @@ class _Scheduler:
             self._resolve(key, "excluded", reason=f"excluded upstream: {self.report.excluded[ep]}")
             return
         rec = self.store.load_record(name, u.unit, u.fingerprint)
-        if rec is not None and u.reason != "--force":  # another run finished it after we planned
+        if self._usable(rec) and u.reason != "--force":  # another run finished it after we planned
             self._from_record(key, rec)
             return
         holder = self.store.claim(name, u.unit, u.fingerprint)
@@ -225,13 +225,18 @@ class _Scheduler:
             name, _ = key
             u = self.units[key]
             rec = self.store.load_record(name, u.unit, u.fingerprint)
-            if rec is not None:
+            if self._usable(rec):
                 del self.waiting[key]
                 self._from_record(key, rec)
             elif self.store.claim_holder(name, u.unit, u.fingerprint) is None:
                 del self.waiting[key]
                 self.state[key] = "ready"
                 self.ready[name].appendleft(key)
+
+    def _usable(self, rec: dict | None) -> bool:
+        """A committed record is this run's answer, unless it excluded the episode and this
+        run's on_bad_episode is 'fail' (the planner plans those to run again)."""
+        return rec is not None and (not rec.get("excluded") or self.plan.config.on_bad_episode == "exclude")
 
     def _from_record(self, key: Key, rec: dict) -> None:
         if rec.get("excluded"):

@@ -61,3 +61,22 @@ class DyingOnceIngest(IngestStage):
             m.touch()
             os._exit(1)
         return {}
+
+
+def _noop(base):
+    return type(f"Noop{base.__name__}", (base,), {"run": lambda self, ctx: {}})
+
+
+from focal_prep.stages.annotate import AnnotateStage  # noqa: E402
+from focal_prep.stages.masks import MasksStage  # noqa: E402
+from focal_prep.stages.pool import PoolStage  # noqa: E402
+
+NoopIngest, NoopAnnotate, NoopMasks = _noop(IngestStage), _noop(AnnotateStage), _noop(MasksStage)
+NoopGeometry, NoopMotion = _noop(GeometryStage), _noop(MotionStage)
+
+
+class UnusablePool(PoolStage):
+    """Every episode is unusable: the stats unit then finds its train split empty."""
+
+    def run(self, ctx):
+        raise DataError("pool: no valid rows", episode=ctx.episode.episode_index)

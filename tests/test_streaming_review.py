@@ -117,3 +117,21 @@ def test_an_episode_excluded_earlier_fails_when_the_policy_is_now_fail(demo_copy
     again = run_plan(plan, progress=False)
     assert not again.ok and again.excluded == {}, again.describe()
     assert [(r.stage, r.episode) for r in again.failures] == [("annotate", 1)] and "backwards" in again.failures[0].message
+
+
+NOOP = {s: f"tests.review_stages:Noop{s.capitalize()}" for s in ("ingest", "annotate", "masks", "geometry", "motion")}
+
+
+def test_a_dataset_unit_with_a_data_error_blocks_the_release_instead_of_crashing(demo_copy):
+    """Every episode excluded: stats raises a DataError (empty train split). The release, which
+    reads the stats unit, is blocked and reported (the old runner did so); it must not crash
+    the run with a KeyError while building the release's task."""
+    cfg = load_run_config(demo_copy(on_bad_episode="exclude"))
+    plan = _swap(build_plan(cfg), {**NOOP, "pool": "tests.review_stages:UnusablePool"})
+    report = run_plan(plan, progress=False)
+    assert not report.ok
+    assert sorted(k for k in report.excluded if k is not None) == [0, 1]
+    assert [(r.stage, r.status) for r in report.results if r.stage == "stats"] == [("stats", "failed")]
+    assert "train split is empty" in report.failures[0].message
+    assert [b[0] for b in report.blocked] == ["release"]
+    assert "FAILED stats" in report.describe() and report.to_json()["blocked"][0]["stage"] == "release"

@@ -303,11 +303,11 @@ class _Scheduler:
         for d in self.dependents.pop(key, []):
             if self.state.get(d) != "pending":
                 continue
-            if outcome == "done" or (outcome == "excluded" and d[1] is None):
+            if outcome == "done" or (outcome == "excluded" and d[1] is None and ep is not None):
                 self.missing[d] -= 1
                 if self.missing[d] == 0:
                     self._make_ready(d)
-            elif outcome == "excluded":
+            elif outcome == "excluded" and ep is not None:
                 self._note_excluded(key, reason)
                 self._resolve(d, "excluded", reason=f"excluded upstream: {reason}")
             elif outcome == "failed" and d[1] is not None:
@@ -342,4 +342,5 @@ def _task(plan: Plan, spec, u, final, ep_info, done_dirs, fps, report) -> UnitTa
         upstream_fingerprints={} if episode_unit else {n: fps[n][None] if plan.spec(n).unit == "dataset" else {str(k): v for k, v in fps[n].items()} for n in spec.needs},
         excluded={} if episode_unit else dict(report.excluded),
     )
-    return UnitTask(spec, u.unit, u.fingerprint, u.inputs, final, ctx, plan.config.on_bad_episode == "exclude")
+    # on_bad_episode excludes episodes: a dataset unit's DataError is a failure (it has no output to read)
+    return UnitTask(spec, u.unit, u.fingerprint, u.inputs, final, ctx, plan.config.on_bad_episode == "exclude" and episode_unit)

@@ -29,6 +29,7 @@ def _setup_logging(verbose: int, quiet: bool = False) -> None:
     h.setFormatter(logging.Formatter("%(asctime)s %(levelname)s [%(stage)s ep=%(episode)s] %(message)s", "%H:%M:%S"))
     root = logging.getLogger("focal_prep")
     root.handlers[:] = [h]
+    root.propagate = False  # lerobot's import calls logging.debug(), which gives the root logger a handler: no second copy
     root.setLevel(logging.ERROR if quiet else logging.DEBUG if verbose > 1 else logging.INFO if verbose else logging.WARNING)
     # quiet third parties (issue 19): lerobot's torchcodec warning only with -v
     from .third_party_output import TORCHCODEC_LOGGER, DropTorchcodecWarning

@@ -75,8 +75,10 @@ def _detect_version(root: Path) -> str:
         raise DataError("not a LeRobot dataset: meta/info.json is missing", file=str(info_path))
     try:
         info = json.loads(info_path.read_text())
-    except json.JSONDecodeError as e:
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise DataError(f"invalid JSON: {e}", file=str(info_path)) from None
+    if not isinstance(info, dict):
+        raise DataError(f"expected a JSON object, got {type(info).__name__}", file=str(info_path))
     version = info.get("codebase_version")
     if version not in SUPPORTED_VERSIONS:
         raise DataError(
@@ -84,7 +86,22 @@ def _detect_version(root: Path) -> str:
             file=str(info_path),
             field="codebase_version",
         )
+    for key, kind in (("fps", (int, float)), ("features", dict)):
+        if not isinstance(info.get(key), kind) or isinstance(info.get(key), bool):
+            raise DataError("missing or not a " + ("number" if key == "fps" else "mapping"), file=str(info_path), field=key)
     return version
+
+
+def _unreadable_parquet(meta: Path) -> tuple[Path, str] | None:
+    """The first metadata parquet file that pyarrow cannot open, and why (to name it)."""
+    import pyarrow.parquet as pq
+
+    for p in sorted(meta.rglob("*.parquet")):
+        try:
+            pq.read_metadata(p)
+        except Exception as e:  # pyarrow raises ArrowInvalid, OSError, ...
+            return p, f"{type(e).__name__}: {e}"
+    return None
 
 
 def open_source(root: str | Path, fmt: str = "auto", tolerance_s: float = 1e-3, repo_id: str = "local/dataset", video_backend: str = "pyav",
@@ -210,7 +227,10 @@ class DatasetSource:
 
         try:
             meta = LeRobotDatasetMetadata(self.repo_id, root=self.root)
-        except Exception as e:  # lerobot raises many kinds; say which dataset failed
+        except Exception as e:  # lerobot raises many kinds; say which dataset (and file) failed
+            bad = _unreadable_parquet(self.root / "meta")
+            if bad is not None:
+                raise DataError(f"not a readable parquet file: {bad[1]}", file=str(bad[0])) from None
             raise DataError(f"lerobot could not read the metadata: {type(e).__name__}: {e}", file=str(self.root / "meta")) from None
         cams = self._cameras()
         rows = meta.episodes.to_list() if hasattr(meta.episodes, "to_list") else list(meta.episodes)

@@ -29,9 +29,11 @@ class ManualAnnotator:
         self.path = Path(path)
         if not self.path.exists():
             raise DataError("manual annotation file not found", file=str(self.path))
+        if self.path.is_dir():
+            raise DataError("is a folder, not a manual annotation file (JSON)", file=str(self.path))
         try:
-            self.data = json.loads(self.path.read_text())
-        except json.JSONDecodeError as e:
+            self.data = json.loads(self.path.read_text(encoding="utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
             raise DataError(f"invalid JSON: {e}", file=str(self.path)) from None
         if not isinstance(self.data, dict) or self.data.get("format") != FORMAT:
             raise DataError(f"format must be {FORMAT!r}", file=str(self.path), field="format")
@@ -50,6 +52,18 @@ class ManualAnnotator:
             return cls(path)  # raises the named "not found" error
         return shared_model({"annotator": "manual", "path": str(path), "size": st.st_size, "mtime_ns": st.st_mtime_ns}, lambda: cls(path))
 
+    def check(self, episodes: list[EpisodeInfo]) -> None:
+        """Plan time: every episode the file names is an index the dataset has (a typo'd or
+        stale key would otherwise be ignored in silence)."""
+        known = {e.episode_index for e in episodes}
+        for key in self.data.get("episodes", {}):
+            try:
+                ep = int(key)
+            except ValueError:
+                raise DataError(f"episode key {key!r} is not an episode index", file=str(self.path), field=f"episodes.{key}") from None
+            if ep not in known:
+                raise DataError(f"names episode {ep}, which the dataset does not have (it has {len(known)} episodes)", file=str(self.path), field=f"episodes.{key}")
+
     def identity(self) -> dict[str, Any]:
         """Nothing file-wide: each episode's unit depends on its own entry (``episode_inputs``),
         so editing one episode's boundaries re-runs that episode only."""
@@ -64,7 +78,16 @@ class ManualAnnotator:
         rows = self.data.get("episodes", {}).get(str(ep))
         if rows is None:
             raise DataError("no annotation for this episode", file=str(self.path), episode=ep)
-        starts = [int(r["start"]) for r in rows]
+        if not isinstance(rows, list):
+            raise DataError("an episode's entry must be a list of subtasks", file=str(self.path), episode=ep)
+        starts = []
+        for i, r in enumerate(rows):
+            if not isinstance(r, dict):
+                raise DataError(f"subtask {i} must be an object {{'start': frame, 'description': ...}}, got {r!r}", file=str(self.path), episode=ep)
+            start = r.get("start")
+            if not isinstance(start, int) or isinstance(start, bool):
+                raise DataError(f"subtask {i}: 'start' must be a frame index (an integer), got {start!r}", file=str(self.path), episode=ep, field="start")
+            starts.append(start)
         subtasks = []
         for i, r in enumerate(rows):
             spec_ents = task.subtasks[i].entities if i < len(task.subtasks) else []

@@ -51,8 +51,8 @@ def read_review(path: Path) -> dict[str, Any]:
 def _read_review(path_s: str, size: int, mtime_ns: int) -> dict[str, Any]:
     path = Path(path_s)
     try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError, IsADirectoryError) as e:
         raise DataError(f"invalid JSON: {e}", file=str(path)) from None
     if not isinstance(data, dict) or data.get("format") != FORMAT or not isinstance(data.get("episodes"), dict):
         raise DataError(f"not a review file: expected {{'format': {FORMAT!r}, 'episodes': {{...}}}}", file=str(path), field="format")

@@ -39,6 +39,14 @@ class AnnotateStage(Stage):
             ann = make_annotator(p, config)
             if hasattr(ann, "check"):
                 ann.check(episodes)
+            if p.review is not None:  # a decision for an episode the dataset lacks is a typo
+                from ..annotators.review import read_review
+
+                path = config.path(p.review)
+                known = {e.episode_index for e in episodes}
+                stray = sorted(int(k) for k in read_review(path)["episodes"] if int(k) not in known)
+                if stray:
+                    raise DataError(f"decisions for episodes {stray[:10]}, which the dataset does not have (it has {len(known)} episodes)", file=str(path), field="episodes")
 
     def unit_inputs(self, config: RunConfig, episode) -> dict[str, Any]:
         """This episode's own inputs only: its task's manifest entry, what the annotator says

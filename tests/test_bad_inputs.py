@@ -529,9 +529,10 @@ def _(c):
     edit_yaml(c.dir / "tasks.yaml", lambda r: r["tasks"][0].update(phrases={"spoon": "a spoon"}))
 
 
-@case("tasks", "dataset task missing from the manifest", expect="put the cube in the box")
+@case("tasks", "dataset task missing from the manifest", code=1, expect=["FAILED annotate ep_000001", "tasks.yaml", "task 'put the cube in the box' is not in the task manifest"])
 def _(c):
-    edit_yaml(c.dir / "tasks.yaml", lambda r: r["tasks"].pop(1))
+    edit_yaml(c.dir / "tasks.yaml", lambda r: r["tasks"].pop(1))  # a unit error: on_bad_episode 'exclude' may drop it
+    return ["run", c.cfg, "--until", "annotate", "--quiet"]
 
 
 # ----------------------------------------------------------------------------- dataset files (found at plan time)

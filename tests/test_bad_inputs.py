@@ -769,8 +769,8 @@ _sidecar_unit_case("mask ids outside the entity table", lambda z: _set_id(z, 200
 _sidecar_unit_case("masks missing a view", lambda z: z.pop("seg|wrist_image"), ["wrist_image"])
 _sidecar_unit_case("masks with too few frames", lambda z: z.update({"seg|image": z["seg|image"][:-5]}), ["frames"])
 _sidecar_unit_case("masks of another image size", lambda z: z.update({"seg|image": z["seg|image"][:, :32, :32]}), ["sidecar masks are 32x32"])
-_sidecar_unit_case("float masks with NaN", lambda z: z.update({"seg|image": np.where(np.arange(z["seg|image"].size).reshape(z["seg|image"].shape) == 7, np.nan, z["seg|image"]).astype(np.float32)}), ["seg|image"])
-_sidecar_unit_case("negative mask ids", lambda z: z.update({"seg|image": z["seg|image"].astype(np.int16) - 1}), ["seg|image"])
+_sidecar_unit_case("float masks with NaN", lambda z: z.update({"seg|image": np.where(np.arange(z["seg|image"].size).reshape(z["seg|image"].shape) == 7, np.nan, z["seg|image"]).astype(np.float32)}), ["seg|image", "masks must be integer entity ids"])
+_sidecar_unit_case("negative mask ids", lambda z: z.update({"seg|image": z["seg|image"].astype(np.int16) - 1}), ["seg|image", "mask id -1 is negative", "frame 0"])
 
 
 @case("sidecar", "corrupt npz", code=1, expect=["episode_000001.npz", "FAILED masks ep_000001"])

@@ -41,9 +41,16 @@ class SimSidecarSource:
         meta_path = self.root / "meta.json"
         if not meta_path.exists():
             raise DataError("mask sidecar has no meta.json", file=str(meta_path))
-        self.meta = json.loads(meta_path.read_text())
+        try:
+            self.meta = json.loads(meta_path.read_text(encoding="utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise DataError(f"invalid JSON: {e}", file=str(meta_path)) from None
+        if not isinstance(self.meta, dict):
+            raise DataError("expected a JSON object", file=str(meta_path))
         if self.meta.get("format") != FORMAT:
             raise DataError(f"unknown sidecar format {self.meta.get('format')!r} (expected {FORMAT!r})", file=str(meta_path), field="format")
+        if not isinstance(self.meta.get("entities"), list) or not all(isinstance(e, str) for e in self.meta["entities"]):
+            raise DataError("`entities` must be a list of entity names", file=str(meta_path), field="entities")
         self.entities: list[str] = list(self.meta["entities"])
         self._hash = FileHashCache()
 
@@ -105,6 +112,11 @@ class SimSidecarSource:
                     f"sidecar masks are {seg.shape[2]}x{seg.shape[1]}, the dataset's images are {shapes[view][1]}x{shapes[view][0]}",
                     file=str(path), episode=ep, field=view,
                 )
+            if not np.issubdtype(seg.dtype, np.integer):
+                raise DataError(f"masks must be integer entity ids (0: none), not {seg.dtype}", file=str(path), episode=ep, field=key)
+            if seg.size and int(seg.min()) < 0:
+                f = int(np.nonzero((seg < 0).reshape(len(seg), -1).any(axis=1))[0][0])
+                raise DataError(f"mask id {int(seg.min())} is negative (ids are 0: none, 1..{len(self.entities)}: entities)", file=str(path), episode=ep, frame=f, field=key)
             top = int(seg.max()) if seg.size else 0
             if top > len(self.entities):
                 f = int(np.nonzero((seg > len(self.entities)).reshape(len(seg), -1).any(axis=1))[0][0])

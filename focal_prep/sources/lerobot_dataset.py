@@ -325,10 +325,12 @@ class DatasetSource:
         return tbl
 
     def check_rows(self, ep: EpisodeInfo) -> None:
-        """Frame indices are 0..T-1 and timestamps agree with fps."""
+        """Frame indices are 0..T-1, timestamps agree with fps, and float features (state,
+        actions) hold no NaN or Inf (a stage or a trainer would read them)."""
         if ep.length == 0:
             raise DataError("episode has zero frames", file=ep.data_file, episode=ep.episode_index)
-        tbl = self.table(ep, ["frame_index", "timestamp"])
+        floats = [k for k, f in self.features.items() if str(f.get("dtype", "")).startswith("float") and k != "timestamp"]
+        tbl = self.table(ep, ["frame_index", "timestamp", *floats])
         fi = tbl["frame_index"].to_numpy()
         if len(fi) != ep.length:
             raise DataError(f"metadata says {ep.length} frames but the data has {len(fi)}", file=ep.data_file, episode=ep.episode_index)
@@ -336,6 +338,12 @@ class DatasetSource:
         if bad.size:
             raise DataError(f"frame_index is not 0..{len(fi) - 1} (found {int(fi[bad[0]])})", file=ep.data_file, episode=ep.episode_index, frame=int(bad[0]))
         ts = tbl["timestamp"].to_numpy().astype(np.float64).reshape(-1)
+        for key in ["timestamp", *floats]:
+            vals = ts if key == "timestamp" else self.column_values(tbl, key, ep)
+            finite = np.isfinite(vals.reshape(len(vals), -1)).all(axis=1)
+            if not finite.all():
+                f = int(np.nonzero(~finite)[0][0])
+                raise DataError("value is NaN or Inf", file=ep.data_file, episode=ep.episode_index, frame=f, field=key)
         err = np.abs(ts - fi / ep.fps)
         bad = np.nonzero(err > self.tolerance_s)[0]
         if bad.size:
@@ -344,6 +352,15 @@ class DatasetSource:
                 f"timestamp {ts[f]:.6f}s disagrees with fps {ep.fps} (expected {f / ep.fps:.6f}s, tolerance {self.tolerance_s}s)",
                 file=ep.data_file, episode=ep.episode_index, frame=f, field="timestamp",
             )
+
+    @staticmethod
+    def column_values(tbl: pa.Table, key: str, ep: EpisodeInfo) -> np.ndarray:
+        """A numeric (scalar or fixed-size list) column as a float64 array (T, ...)."""
+        col = tbl[key].combine_chunks()
+        if pa.types.is_fixed_size_list(col.type) or pa.types.is_list(col.type):
+            flat = col.flatten().to_numpy(zero_copy_only=False).astype(np.float64)
+            return flat.reshape(len(col), -1) if len(col) else flat.reshape(0, 0)
+        return col.to_numpy(zero_copy_only=False).astype(np.float64)
 
     def column(self, ep: EpisodeInfo, key: str) -> np.ndarray:
         tbl = self.table(ep, [key])

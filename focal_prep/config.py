@@ -65,6 +65,9 @@ class SplitConfig(Strict):
 
     @model_validator(mode="after")
     def _disjoint(self) -> "SplitConfig":
+        for name in [self.default, *self.assign]:
+            if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", name):
+                raise ValueError(f"split name {name!r} must be letters, digits, '.', '_' or '-' (e.g. train, val)")
         seen: dict[int, str] = {}
         for name, eps in self.assign.items():
             for e in eps:

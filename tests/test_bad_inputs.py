@@ -442,7 +442,7 @@ def _(c):
     c.yaml(lambda r: r.update(split={"train": [0]}))
 
 
-@case("split", "empty split name", expect="split")
+@case("split", "empty split name", expect=["split", "split name '' must be"])
 def _(c):
     c.yaml(lambda r: r.update(split={"assign": {"": [1]}}))
 

@@ -118,10 +118,31 @@ def cmd_status(args: argparse.Namespace) -> int:
     return 0
 
 
+def read_release_manifest(path: str | Path) -> Path:
+    """The release folder a command names (its folder or its manifest.json), checked to hold a
+    readable manifest: a wrong path or a broken manifest is named here, not deep inside a reader."""
+    from .errors import DataError
+
+    p = Path(path)
+    root = p.parent if p.name == "manifest.json" else p
+    man = root / "manifest.json"
+    if not root.is_dir():
+        raise DataError("no such release folder", file=str(root))
+    if not man.is_file():
+        raise DataError("not a release: it has no manifest.json", file=str(man))
+    try:
+        data = json.loads(man.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise DataError(f"the release manifest is not valid JSON: {e}", file=str(man)) from None
+    if not isinstance(data, dict):
+        raise DataError(f"the release manifest must be a JSON object, not {type(data).__name__}", file=str(man))
+    return root
+
+
 def cmd_verify(args: argparse.Namespace) -> int:
     from .release.verify import verify_release
 
-    report = verify_release(Path(args.release), config=args.config)
+    report = verify_release(read_release_manifest(args.release), config=args.config)
     if args.json:
         print(json.dumps(report.to_json(), indent=2))
     else:
@@ -130,9 +151,14 @@ def cmd_verify(args: argparse.Namespace) -> int:
 
 
 def cmd_audit(args: argparse.Namespace) -> int:
+    from .errors import ConfigError
     from .release.audit import audit_release
 
-    report = audit_release(Path(args.release), Path(args.config), rows=args.rows, rtol=args.rtol)
+    if args.rows is not None and args.rows < 1:
+        raise ConfigError(f"--rows must be at least 1 (got {args.rows})")
+    if args.rtol is not None and not args.rtol >= 0:
+        raise ConfigError(f"--rtol must be a tolerance >= 0 (got {args.rtol})")
+    report = audit_release(read_release_manifest(args.release), Path(args.config), rows=args.rows, rtol=args.rtol)
     print(json.dumps(report, indent=2) if args.json else report["text"])
     return 0 if report["ok"] else 1
 
@@ -194,7 +220,7 @@ def cmd_manifest(args: argparse.Namespace) -> int:
 def cmd_export(args: argparse.Namespace) -> int:
     from .export.lerobot_language import export_lerobot
 
-    res = export_lerobot(Path(args.release), Path(args.dataset), Path(args.out), extras=not args.no_extras)
+    res = export_lerobot(read_release_manifest(args.release), Path(args.dataset), Path(args.out), extras=not args.no_extras)
     print(f"wrote {res['path']}: {res['episodes']} episodes, {res['subtask_rows']} subtask rows in {res['column']}"
           + (f", extra features {', '.join(res['extras'])}" if res["extras"] else "") + f" (LeRobot validator: {res['validator']})")
     return 0
@@ -204,6 +230,13 @@ def cmd_plan(args: argparse.Namespace) -> int:
     from .config import load_run_config
     from .costplan import describe, plan_cost, to_json
 
+    from .errors import ConfigError
+
+    for flag, v in (("--geometry-s-per-frame", args.geometry_s_per_frame), ("--motion-s-per-clip", args.motion_s_per_clip)):
+        if v is not None and not v > 0:
+            raise ConfigError(f"{flag} must be a positive number of seconds (got {v})")
+    if args.calibrate < 0:
+        raise ConfigError(f"--calibrate must be 0 (no timing) or a number of units (got {args.calibrate})")
     cfg = load_run_config(args.config)
     plan = plan_cost(cfg, geometry_s=args.geometry_s_per_frame, motion_s=args.motion_s_per_clip, calibrate_units=args.calibrate)
     print(to_json(plan) if args.json else describe(plan))

@@ -64,6 +64,18 @@ def _release_by_episode(reader) -> dict[int, dict[int, int]]:
     return out
 
 
+def _check_release_verifies(release: Path) -> None:
+    """A changed or corrupt release would be copied into the exported dataset in silence:
+    export only what `focal-prep verify` passes."""
+    from ..release.verify import verify_release
+
+    rep = verify_release(release)
+    if not rep.ok:
+        bad = rep.failures()
+        detail = "; ".join(f"{c.name}: {c.detail}" for c in bad[:3]) + (f" (and {len(bad) - 3} more)" if len(bad) > 3 else "")
+        raise DataError(f"the release does not verify, so it is not exported ({detail}); run `focal-prep verify {release}`", file=str(release))
+
+
 def _check_inputs(release: Path, dataset: Path, out: Path, reader) -> None:
     from ..hashing import sha256_file
 
@@ -121,6 +133,7 @@ def export_lerobot(release: str | Path, dataset: str | Path, out: str | Path, ex
     from ..release import ReleaseReader
 
     release, dataset, out = Path(release), Path(dataset), Path(out)
+    _check_release_verifies(release)
     reader = ReleaseReader(release, scopes=())
     _check_inputs(release, dataset, out, reader)
     positions = _release_by_episode(reader)

@@ -937,18 +937,18 @@ def _(c):
     return ["plan", c.cfg]
 
 
-@case("cli verify", "missing release", code=1, expect=["[FAIL] manifest exists", "no_release/manifest.json"])
+@case("cli verify", "missing release", expect=["no_release", "no such release folder"])
 def _(c):
     return ["verify", c.tmp / "no_release"]
 
 
-@case("cli verify", "folder without a manifest", code=1, expect=["[FAIL] manifest exists", "empty/manifest.json"])
+@case("cli verify", "folder without a manifest", expect=["empty/manifest.json", "not a release"])
 def _(c):
     (c.tmp / "empty").mkdir()
     return ["verify", c.tmp / "empty"]
 
 
-@case("cli verify", "a run config instead of a release", code=1, expect=["[FAIL] manifest exists", "run.yaml"])
+@case("cli verify", "a run config instead of a release", expect=["run.yaml", "no such release folder"])
 def _(c):
     return ["verify", c.cfg]
 
@@ -964,7 +964,7 @@ def _(c):
     return ["verify", c.rel, "--config", c.ran_cfg]
 
 
-@case("cli audit", "missing release", expect=["no_release"])
+@case("cli audit", "missing release", expect=["no_release", "no such release folder"])
 def _(c):
     return ["audit", c.tmp / "no_release", c.cfg]
 

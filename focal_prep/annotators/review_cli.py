@@ -36,10 +36,54 @@ def load_annotations(cfg: RunConfig) -> dict[int, tuple[AnnotationRecord, bool]]
     return out
 
 
+def _episode(cfg: RunConfig, episode: int):
+    """The dataset's episode of that index, or a ConfigError naming it."""
+    from ..sources import source_for
+
+    eps = {e.episode_index: e for e in source_for(cfg).episodes()}
+    if episode not in eps:
+        raise ConfigError(f"--episode {episode}: episode {episode} is not in the dataset {cfg.path(cfg.dataset.root)} (it has {len(eps)} episodes)")
+    return eps[episode]
+
+
+def _parse_starts(text: str) -> list[int]:
+    out = []
+    for part in text.split(","):
+        try:
+            out.append(int(part.strip()))
+        except ValueError:
+            raise ConfigError(f"--edit-starts: {part.strip()!r} is not a frame index (expected e.g. '0,24,59,83')") from None
+    return out
+
+
+def _check_edit(cfg: RunConfig, episode: int, entry: dict[str, Any]) -> None:
+    """An edit is validated now, like the annotation it replaces (it would otherwise fail on
+    the next run): as many starts as the task has subtasks, increasing from 0, inside the
+    episode, entities among the task's."""
+    from ..errors import DataError
+    from ..stages.common import task_spec_for
+    from .base import Subtask
+    from .review import apply_review
+
+    ep = _episode(cfg, episode)
+    task = task_spec_for(cfg, ep)
+    placeholder = AnnotationRecord(episode, task.task, ep.length, [Subtask(i, s.description, 0, 0, list(s.entities)) for i, s in enumerate(task.subtasks)], {})
+    try:
+        apply_review(placeholder, entry, task, file=None)
+    except DataError as e:
+        raise ConfigError(f"--edit-starts/--edit-entities for episode {episode}: {e.bare_message}") from None
+
+
 def _reference(cfg: RunConfig, ground_truth: str | None, episodes: list[int]) -> tuple[dict[int, list[int]], str]:
     if ground_truth:
-        gt = json.loads(Path(ground_truth).read_text())
-        return {int(k): [int(r["start"]) for r in v] for k, v in gt.get("episodes", {}).items() if int(k) in episodes}, f"ground truth {ground_truth}"
+        try:
+            gt = json.loads(Path(ground_truth).read_text(encoding="utf-8"))
+            if not isinstance(gt, dict) or not isinstance(gt.get("episodes", {}), dict):
+                raise ValueError("expected {'episodes': {index: [{'start': frame, ...}, ...]}}")
+            starts = {int(k): [int(r["start"]) for r in v] for k, v in gt.get("episodes", {}).items() if int(k) in episodes}
+        except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError) as e:
+            raise ConfigError(f"{ground_truth}: cannot read the ground-truth annotation file: {e}") from None
+        return starts, f"ground truth {ground_truth}"
     from ..config import GripperEventsParams
     from ..sources import source_for
     from ..stages.common import task_spec_for
@@ -83,16 +127,24 @@ def review_command(args: Any) -> int:
             raise ConfigError(f"{cfg.source_path}: stages.annotate.review names no review file to write")
         if args.episode is None:
             raise ConfigError("--accept/--reject/--edit-starts need --episode N")
+        if args.edit_entities and decision != "edit":
+            raise ConfigError("--edit-entities goes with --edit-starts (an edit); accept and reject keep the entities")
+        _episode(cfg, args.episode)
         entry: dict[str, Any] = {"decision": decision}
         if decision == "edit":
-            entry["starts"] = [int(x) for x in args.edit_starts.split(",")]
+            entry["starts"] = _parse_starts(args.edit_starts)
             if args.edit_entities:
                 entry["entities"] = [[e.strip() for e in grp.split(",") if e.strip()] for grp in args.edit_entities.split(";")]
+            _check_edit(cfg, args.episode, entry)
         if args.note:
             entry["note"] = args.note
         write_review_entry(review_path, args.episode, entry)
         print(f"{review_path}: episode {args.episode} -> {decision}; run `focal-prep run {args.config}` to apply it")
         return 0
+    if args.tolerance < 0:
+        raise ConfigError(f"--tolerance must be 0 or more frames (got {args.tolerance})")
+    if args.episode is not None:
+        _episode(cfg, args.episode)
     anns = load_annotations(cfg)
     if not anns:
         print(f"no annotations yet: run `focal-prep run {args.config} --until annotate`")

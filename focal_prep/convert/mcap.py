@@ -28,7 +28,7 @@ import numpy as np
 
 from ..atomic import LazyNpz, write_json_atomic, write_npz_atomic
 from ..config import McapConvertConfig
-from ..errors import DataError
+from ..errors import ConfigError, DataError
 from ..hashing import sha256_file
 from .align import AlignReport, hold, interpolate, make_grid, nearest, stats
 from .mcap_messages import (CAMERA_INFO_TYPES, IMAGE_TYPES, JOINT_STATE_TYPES, Sample, Streams, camera_info, decode_image,
@@ -353,7 +353,10 @@ def convert_mcap(cfg: McapConvertConfig, show_third_party: bool = False) -> dict
     files = find_recordings(src)
     out = cfg.path(cfg.output)
     cache = out.with_name(out.name + ".aligned")
-    cache.mkdir(parents=True, exist_ok=True)
+    try:
+        cache.mkdir(parents=True, exist_ok=True)
+    except OSError as e:  # a parent is a regular file, or not writable
+        raise ConfigError(f"{cfg.source_path}: output {out} cannot be written here: {e.strerror or e}") from None
     with third_party_output(None if show_third_party else cache / "convert.log"):
         return _convert(cfg, files, out, cache)
 

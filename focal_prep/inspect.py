@@ -96,10 +96,10 @@ def ground_truth_starts(path: Path | None, episode: int) -> list[int] | None:
     if path is None:
         return None
     try:
-        rows = json.loads(Path(path).read_text()).get("episodes", {}).get(str(episode))
-    except (OSError, json.JSONDecodeError) as e:
-        raise ConfigError(f"{path}: cannot read the ground-truth annotation file: {e}") from None
-    return None if rows is None else [int(r["start"]) for r in rows]
+        rows = json.loads(Path(path).read_text(encoding="utf-8")).get("episodes", {}).get(str(episode))
+        return None if rows is None else [int(r["start"]) for r in rows]
+    except (OSError, UnicodeDecodeError, ValueError, AttributeError, KeyError, TypeError) as e:
+        raise ConfigError(f"{path}: cannot read the ground-truth annotation file: {type(e).__name__}: {e}") from None
 
 
 def write_recording(cfg: RunConfig, episodes: list[int], path: Path | None, scope: str = "subtask", release: Path | None = None, spawn: bool = False, serve: bool = False,
@@ -249,8 +249,13 @@ def inspect_command(args: argparse.Namespace) -> int:
         raise ConfigError("say where the recording goes: --save out.rrd, --spawn or --serve")
     out = Path(args.save) if args.save else None
     if out is not None:
-        out.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as e:  # a parent is a regular file, or not writable
+            raise ConfigError(f"--save {out}: cannot write there: {e.strerror or e}") from None
     gt = Path(args.ground_truth) if getattr(args, "ground_truth", None) else None
+    for epi in args.episode:  # read (and so check) the file before anything is decoded
+        ground_truth_starts(gt, epi)
     write_recording(cfg, args.episode, out, scope=args.scope, release=release, spawn=args.spawn, serve=args.serve, ground_truth=gt)
     if out is not None:
         print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB); open it with: rerun {out}")

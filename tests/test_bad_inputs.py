@@ -1035,7 +1035,7 @@ def _(c):
     return ["inspect", c.ran_cfg, "--episode", "0", "--ground-truth", c.tmp / "bad_gt.json", "--save", c.tmp / "x.rrd"]
 
 
-@case("cli inspect", "--save under a file", expect=["blocker"])
+@case("cli inspect", "--save under a file", expect=["blocker", "cannot write there"])
 def _(c):
     (c.tmp / "blocker").write_text("x")
     return ["inspect", c.ran_cfg, "--episode", "0", "--save", c.tmp / "blocker/x.rrd"]
@@ -1220,7 +1220,7 @@ def _(c):
     return ["convert", "mcap", _mcap_config(c)]
 
 
-@case("cli convert", "output under a file", expect=["blocker"])
+@case("cli convert", "output under a file", expect=["blocker", "cannot be written here"])
 def _(c):
     from .mcap_writers import write_ros2
 

@@ -198,6 +198,14 @@ def cmd_review(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
+    from .errors import ConfigError
+
+    if args.size < 32:  # smaller frames crash the AV1 encoder in a worker process
+        raise ConfigError(f"--size must be at least 32 pixels (got {args.size})")
+    if args.episodes_per_task < 1:
+        raise ConfigError(f"--episodes-per-task must be at least 1 (got {args.episodes_per_task}); an empty demo is of no use")
+    if args.max_frames is not None and args.max_frames < 2:
+        raise ConfigError(f"--max-frames must be at least 2 (got {args.max_frames})")
     if args.kind == "robosuite":
         from .demo.robosuite_demo import make_robosuite_demo
 

@@ -130,7 +130,7 @@ def case(kind: str, name: str, code: int | tuple[int, ...] = 2, expect: list[str
     """Register a case; ``plan_time`` (default: code 2 on a `run`) asserts no unit folder exists."""
 
     def deco(fn):
-        cid = f"{kind}: {name}"
+        cid = f"{kind}: {name}" + (" [block shape]" if BLOCK in marks else "")
         assert cid not in CASES, cid
         CASES[cid] = Case(kind, name, fn, code, [expect] if isinstance(expect, str) else list(expect), plan_time, tuple(marks))
         return fn
@@ -1229,6 +1229,31 @@ def _(c):
     from .mcap_writers import JOINTS
 
     return ["convert", "mcap", _mcap_config(c, output="blocker/lerobot", state={"topic": "/joint_states", "joints": JOINTS})]
+
+
+@case("cli demo", "--size 0", expect="--size must be at least 32 pixels (got 0)")
+def _(c):
+    return ["demo", c.tmp / "d", "--kind", "synthetic", "--size", "0"]
+
+
+@case("cli demo", "--size too small for the encoder", expect="--size must be at least 32 pixels (got 16)")
+def _(c):
+    return ["demo", c.tmp / "d", "--kind", "synthetic", "--size", "16"]
+
+
+@case("cli demo", "--episodes-per-task 0", expect="--episodes-per-task must be at least 1")
+def _(c):
+    return ["demo", c.tmp / "d", "--kind", "synthetic", "--episodes-per-task", "0"]
+
+
+@case("cli demo", "--max-frames 0", expect="--max-frames must be at least 2")
+def _(c):
+    return ["demo", c.tmp / "d", "--max-frames", "0"]
+
+
+@case("cli demo", "unknown kind", expect="argument --kind: invalid choice: 'mujoco'")
+def _(c):
+    return ["demo", c.tmp / "d", "--kind", "mujoco"]
 
 
 # ============================================================================= tampered releases

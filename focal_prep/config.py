@@ -347,8 +347,9 @@ class RunConfig(FileConfig):
     dataset: DatasetConfig
     tasks: Path | None = Field(None, description="Task manifest: subtask descriptions and entities per task.")
     views: ViewsConfig
-    horizon: Annotated[int, Field(ge=1, description="Action horizon H in frames.")] = 10
-    clip_frames: Annotated[int, Field(ge=1, description="K future frames per motion clip.")] = 10
+    # strict: YAML's `yes`/`true` is a bool, and pydantic would otherwise read it as 1
+    horizon: Annotated[int, Field(ge=1, strict=True, description="Action horizon H in frames.")] = 10
+    clip_frames: Annotated[int, Field(ge=1, strict=True, description="K future frames per motion clip.")] = 10
     output_root: Path = Field(description="Where caches and releases are written.")
     split: SplitConfig = SplitConfig()
     on_bad_episode: Literal["fail", "exclude"] = Field(

@@ -75,6 +75,8 @@ class Ctx:
     run with its release (`ran_cfg`, `rel`), and a scratch folder (`tmp`)."""
 
     def __init__(self, demo_src: Path, demo_release, tmp: Path) -> None:
+        """``demo_release``: the (run config, release) pair, or a function returning it (the
+        full pipeline runs once per session, only when a case first asks for it)."""
         self._demo_src, self._demo_release, self.tmp = demo_src, demo_release, tmp
         self._cfg = self._ran = None
 
@@ -91,7 +93,8 @@ class Ctx:
     @property
     def ran_cfg(self) -> Path:
         if self._ran is None:
-            self._ran = writable_copy(self._demo_release[0].parent, self.tmp / "ran") / "run.yaml"
+            pair = self._demo_release() if callable(self._demo_release) else self._demo_release
+            self._ran = writable_copy(pair[0].parent, self.tmp / "ran") / "run.yaml"
         return self._ran
 
     @property
@@ -139,8 +142,8 @@ def case(kind: str, name: str, code: int | tuple[int, ...] = 2, expect: list[str
 
 
 @pytest.fixture()
-def ctx(demo_src, demo_release, tmp_path) -> Ctx:
-    return Ctx(demo_src, demo_release, tmp_path)
+def ctx(demo_src, tmp_path, request) -> Ctx:
+    return Ctx(demo_src, lambda: request.getfixturevalue("demo_release"), tmp_path)
 
 
 # ============================================================================= run config
@@ -217,6 +220,11 @@ def _(c):
 @case("config", "horizon a fraction", expect=["horizon", "valid integer"])
 def _(c):
     c.yaml(lambda r: r.update(horizon=2.5))
+
+
+@case("config", "horizon: yes (a YAML bool)", expect=["horizon", "valid integer"])
+def _(c):
+    c.cfg.write_text(c.cfg.read_text().replace("horizon: 10", "horizon: yes"))
 
 
 @case("config", "clip_frames 0", expect="clip_frames")

@@ -75,8 +75,10 @@ def _detect_version(root: Path) -> str:
         raise DataError("not a LeRobot dataset: meta/info.json is missing", file=str(info_path))
     try:
         info = json.loads(info_path.read_text())
-    except json.JSONDecodeError as e:
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise DataError(f"invalid JSON: {e}", file=str(info_path)) from None
+    if not isinstance(info, dict):
+        raise DataError(f"expected a JSON object, got {type(info).__name__}", file=str(info_path))
     version = info.get("codebase_version")
     if version not in SUPPORTED_VERSIONS:
         raise DataError(
@@ -84,7 +86,22 @@ def _detect_version(root: Path) -> str:
             file=str(info_path),
             field="codebase_version",
         )
+    for key, kind in (("fps", (int, float)), ("features", dict)):
+        if not isinstance(info.get(key), kind) or isinstance(info.get(key), bool):
+            raise DataError("missing or not a " + ("number" if key == "fps" else "mapping"), file=str(info_path), field=key)
     return version
+
+
+def _unreadable_parquet(meta: Path) -> tuple[Path, str] | None:
+    """The first metadata parquet file that pyarrow cannot open, and why (to name it)."""
+    import pyarrow.parquet as pq
+
+    for p in sorted(meta.rglob("*.parquet")):
+        try:
+            pq.read_metadata(p)
+        except Exception as e:  # pyarrow raises ArrowInvalid, OSError, ...
+            return p, f"{type(e).__name__}: {e}"
+    return None
 
 
 def open_source(root: str | Path, fmt: str = "auto", tolerance_s: float = 1e-3, repo_id: str = "local/dataset", video_backend: str = "pyav",
@@ -210,7 +227,10 @@ class DatasetSource:
 
         try:
             meta = LeRobotDatasetMetadata(self.repo_id, root=self.root)
-        except Exception as e:  # lerobot raises many kinds; say which dataset failed
+        except Exception as e:  # lerobot raises many kinds; say which dataset (and file) failed
+            bad = _unreadable_parquet(self.root / "meta")
+            if bad is not None:
+                raise DataError(f"not a readable parquet file: {bad[1]}", file=str(bad[0])) from None
             raise DataError(f"lerobot could not read the metadata: {type(e).__name__}: {e}", file=str(self.root / "meta")) from None
         cams = self._cameras()
         rows = meta.episodes.to_list() if hasattr(meta.episodes, "to_list") else list(meta.episodes)
@@ -305,10 +325,12 @@ class DatasetSource:
         return tbl
 
     def check_rows(self, ep: EpisodeInfo) -> None:
-        """Frame indices are 0..T-1 and timestamps agree with fps."""
+        """Frame indices are 0..T-1, timestamps agree with fps, and float features (state,
+        actions) hold no NaN or Inf (a stage or a trainer would read them)."""
         if ep.length == 0:
             raise DataError("episode has zero frames", file=ep.data_file, episode=ep.episode_index)
-        tbl = self.table(ep, ["frame_index", "timestamp"])
+        floats = [k for k, f in self.features.items() if str(f.get("dtype", "")).startswith("float") and k != "timestamp"]
+        tbl = self.table(ep, ["frame_index", "timestamp", *floats])
         fi = tbl["frame_index"].to_numpy()
         if len(fi) != ep.length:
             raise DataError(f"metadata says {ep.length} frames but the data has {len(fi)}", file=ep.data_file, episode=ep.episode_index)
@@ -316,6 +338,12 @@ class DatasetSource:
         if bad.size:
             raise DataError(f"frame_index is not 0..{len(fi) - 1} (found {int(fi[bad[0]])})", file=ep.data_file, episode=ep.episode_index, frame=int(bad[0]))
         ts = tbl["timestamp"].to_numpy().astype(np.float64).reshape(-1)
+        for key in ["timestamp", *floats]:
+            vals = ts if key == "timestamp" else self.column_values(tbl, key, ep)
+            finite = np.isfinite(vals.reshape(len(vals), -1)).all(axis=1)
+            if not finite.all():
+                f = int(np.nonzero(~finite)[0][0])
+                raise DataError("value is NaN or Inf", file=ep.data_file, episode=ep.episode_index, frame=f, field=key)
         err = np.abs(ts - fi / ep.fps)
         bad = np.nonzero(err > self.tolerance_s)[0]
         if bad.size:
@@ -324,6 +352,15 @@ class DatasetSource:
                 f"timestamp {ts[f]:.6f}s disagrees with fps {ep.fps} (expected {f / ep.fps:.6f}s, tolerance {self.tolerance_s}s)",
                 file=ep.data_file, episode=ep.episode_index, frame=f, field="timestamp",
             )
+
+    @staticmethod
+    def column_values(tbl: pa.Table, key: str, ep: EpisodeInfo) -> np.ndarray:
+        """A numeric (scalar or fixed-size list) column as a float64 array (T, ...)."""
+        col = tbl[key].combine_chunks()
+        if pa.types.is_fixed_size_list(col.type) or pa.types.is_list(col.type):
+            flat = col.flatten().to_numpy(zero_copy_only=False).astype(np.float64)
+            return flat.reshape(len(col), -1) if len(col) else flat.reshape(0, 0)
+        return col.to_numpy(zero_copy_only=False).astype(np.float64)
 
     def column(self, ep: EpisodeInfo, key: str) -> np.ndarray:
         tbl = self.table(ep, [key])

@@ -10,7 +10,7 @@ runs the CLI in-process and checks the exit code, that no traceback reached the 
 Exit codes: 2 a config, argument or data problem found before anything ran; 1 a unit that failed
 on its episode's data (the others still run), a release that does not verify, or a flagged
 recording. Cases marked ``BLOCK`` write the backend blocks (``masks:``, ``annotate:``, teacher
-blocks) in today's nested YAML shape and must follow that shape when it changes.
+blocks), in their flat discriminated-union shape (``masks: {source: sim, sidecar: ...}``).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from focal_prep.cli import main
 
 from .conftest import copy_demo
 
-BLOCK = "block"  # depends on the nested YAML shape of a backend block (masks/annotate/teacher)
+BLOCK = "block"  # writes a backend block (masks/annotate/teacher) in its flat shape
 
 
 # ----------------------------------------------------------------------------- machinery
@@ -399,7 +399,7 @@ def _(c):
     c.stage("geometry", teacher={"kind": "dust3r"})
 
 
-@case("config", "vggt without a checkpoint", expect="kind 'vggt' needs `checkpoint:`", marks=(BLOCK,))
+@case("config", "vggt without a checkpoint", expect="stages.geometry.teacher.checkpoint: Field required", marks=(BLOCK,))
 def _(c):
     c.stage("geometry", teacher={"kind": "vggt"})
 
@@ -416,7 +416,7 @@ def _(c):
 
 @case("config", "vlm api key in api_key_env", expect="api_key_env is the NAME of an environment variable", marks=(BLOCK,))
 def _(c):
-    c.stage("annotate", annotator="vlm", vlm={"model": "m", "base_url": "http://127.0.0.1:1/v1", "views": ["image"], "api_key_env": "sk-abc123"})
+    c.yaml(lambda r: r["stages"].update(annotate={"annotator": "vlm", "model": "m", "base_url": "http://127.0.0.1:1/v1", "views": ["image"], "api_key_env": "sk-abc123"}))
 
 
 @case("config", "review_state unknown", expect="stages.annotate.review_state", marks=(BLOCK,))
@@ -620,19 +620,19 @@ def _(c):
 
 
 # ----------------------------------------------------------------------------- annotation file
-@case("annotation", "manual annotator without a file", expect="annotator 'manual' needs", marks=(BLOCK,))
+@case("annotation", "manual annotator without a file", expect="stages.annotate.path: Field required", marks=(BLOCK,))
 def _(c):
-    c.yaml(lambda r: r["stages"]["annotate"].pop("manual"))
+    c.yaml(lambda r: r["stages"]["annotate"].pop("path"))
 
 
 @case("annotation", "missing annotation file", expect="manual annotation file not found", marks=(BLOCK,))
 def _(c):
-    c.stage("annotate", manual={"path": "none.json"})
+    c.stage("annotate", path="none.json")
 
 
 @case("annotation", "annotation path is a folder", expect=["sidecar", "folder"], marks=(BLOCK,))
 def _(c):
-    c.stage("annotate", manual={"path": "sidecar"})
+    c.stage("annotate", path="sidecar")
 
 
 @case("annotation", "not JSON", expect="invalid JSON")
@@ -753,7 +753,7 @@ def _(c):
 
 @case("sidecar", "sidecar path is a file", expect=["tasks.yaml"], marks=(BLOCK,))
 def _(c):
-    c.stage("masks", sim={"sidecar": "tasks.yaml"})
+    c.stage("masks", sidecar="tasks.yaml")
 
 
 def _sidecar_unit_case(name: str, edit, expect: list[str], ep: int = 0):
@@ -824,7 +824,7 @@ def _nan_case(name: str, col: str, dim: int, value: float, until: str, gripper: 
     @case("nan", name, code=(1, 2), expect=["NaN or Inf", f"episode {ep}", f"frame {frame}", col], plan_time=False, marks=(BLOCK,) if gripper else ())
     def _(c):
         if gripper:
-            c.stage("annotate", annotator="gripper-events")
+            c.yaml(lambda r: r["stages"].update(annotate={"annotator": "gripper-events"}))
         _edit_column(c, col, ep, frame, dim, value)
         return ["run", c.cfg, "--until", until, "--quiet"]
 

@@ -143,10 +143,12 @@ def test_bad_episode_is_reported_or_excluded(demo_copy):
     d = json.loads(gt.read_text())
     d["episodes"]["1"][1]["start"] = 0  # goes backwards
     gt.write_text(json.dumps(d))
-    report = run_plan(build_plan(cfg, until="masks"), progress=False)
+    report = run_plan(build_plan(cfg, until="pool"), progress=False)
     assert not report.ok
     assert len(report.failures) == 1 and "episode 1" in report.failures[0].message and "backwards" in report.failures[0].message
-    assert [b[:2] for b in report.blocked] == [("masks", "ep_000001")]
+    # a failure blocks only what reads it: episode 1's pool unit, not its masks or teachers
+    assert [b[:2] for b in report.blocked] == [("pool", "ep_000001")]
+    assert {("masks", 1), ("geometry", 1), ("motion", 1)} <= {(r.stage, r.episode) for r in report.results if r.status == "ok"}
     excl = cfg.model_copy(update={"on_bad_episode": "exclude"})
     report = run_plan(build_plan(excl, until="stats"), progress=False)
     assert report.ok, report.describe()

@@ -40,3 +40,33 @@ def test_serial_order_is_dependency_order(demo_copy):
             ups = [k for k in pos if k[0] == need and (ep is None or k[1] == ep or k[1] is None)]
             assert ups and all(pos[k] < i for k in ups), (stage, ep, need)
     assert {s for s, _ in order} == set(plan.selected)
+
+
+def test_a_finished_stage_frees_its_models_in_a_worker():
+    """Workers run several stages side by side; a stage's models go once it has no units
+    left, and a model another running stage also uses stays."""
+    from focal_prep.engine import models
+
+    models.clear_models()
+    built = []
+
+    def build(name):
+        return lambda: built.append(name) or object()
+
+    models.set_current_stage("geometry")
+    models.shared_model({"geometry_teacher": 1}, build("g"))
+    models.shared_model({"shared_segmenter": 1}, build("s"))
+    models.set_current_stage("motion")
+    models.shared_model({"motion_teacher": 1}, build("m"))
+    models.shared_model({"shared_segmenter": 1}, build("s"))
+    assert built == ["g", "s", "m"]
+    assert models.drop_stage_models(["geometry"]) == 1  # the segmenter is motion's too
+    models.set_current_stage("motion")
+    models.shared_model({"shared_segmenter": 1}, build("s"))
+    models.shared_model({"motion_teacher": 1}, build("m"))
+    assert built == ["g", "s", "m"]  # still cached
+    assert models.drop_stage_models(["geometry", "motion"]) == 2
+    models.shared_model({"motion_teacher": 1}, build("m"))
+    assert built == ["g", "s", "m", "m"]  # rebuilt after it was dropped
+    models.clear_models()
+    models.set_current_stage("")

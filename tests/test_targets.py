@@ -6,7 +6,6 @@ import numpy as np
 
 from focal_prep.config import load_run_config
 from focal_prep.engine import build_plan, run_plan
-from focal_prep.math.pooling import geometry_target, motion_target
 from focal_prep.release import ReleaseReader
 
 

@@ -8,7 +8,6 @@ retry and flagging with answers written to exercise each path.
 from __future__ import annotations
 
 import json
-import shutil
 import time
 from pathlib import Path
 

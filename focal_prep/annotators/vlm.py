@@ -34,14 +34,13 @@ from pathlib import Path
 from string import Template
 from typing import Any
 
-import numpy as np
 from pydantic import BaseModel, ConfigDict, ValidationError
 
 from ..config import TaskSpec, VLMAnnotatorParams
 from ..errors import ConfigError, DataError
 from ..hashing import sha256_bytes, sha256_json
 from ..sources import DatasetSource, EpisodeInfo
-from .base import AnnotationRecord, Subtask, build_subtasks, validate_record
+from .base import AnnotationRecord, build_subtasks, validate_record
 from .contact_sheet import make_tiles, pack_sheets, sample_frame_indices
 from .response_cache import ResponseCache, cache_key
 

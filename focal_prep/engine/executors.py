@@ -19,7 +19,7 @@ import traceback
 from collections import deque
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
@@ -39,6 +39,8 @@ class UnitTask:
     final_dir: Path
     context: UnitContext
     exclude_on_data_error: bool = False
+    # stages with no units left when this one was sent: the worker drops their models first
+    finished_stages: tuple[str, ...] = ()
 
 
 @dataclass
@@ -74,6 +76,11 @@ def execute_unit(task: UnitTask) -> UnitResult:
     ctx.fingerprint = task.fingerprint
     excluded = None
     summary: dict[str, Any] = {}
+    from .models import drop_stage_models, set_current_stage
+
+    if task.finished_stages:
+        drop_stage_models(task.finished_stages)
+    set_current_stage(task.spec.name)
     try:
         stage = task.spec.load_class()()
         try:
@@ -120,8 +127,9 @@ def unit_log_path(task: UnitTask) -> Path:
 
 @contextlib.contextmanager
 def capture_unit_log(path: Path, header: str) -> Iterator[None]:
-    """Append every log record (INFO and up, any logger) made while the block runs to ``path``.
-    For worker processes: their records would otherwise be lost with the worker."""
+    """Append the log records made while the block runs to ``path`` (focal_prep's INFO and up,
+    other libraries' WARNING and up). For worker processes: their records would otherwise be
+    lost with the worker."""
     path.parent.mkdir(parents=True, exist_ok=True)
     handler = logging.FileHandler(path, mode="a", encoding="utf-8")
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
@@ -163,7 +171,8 @@ def _rm(path: Path) -> None:
 class Executor:
     """How units run. The runner streams units in as soon as they are ready:
 
-    - ``start(specs)``: the stages this run may submit (before the first ``submit``);
+    - ``start(specs, counts)``: the stages this run may submit and how many units of each
+      (before the first ``submit``);
     - ``free_slots(spec)``: how many more units of that stage may be submitted now (bounded
       in-flight submission is the executor's rule, per stage or overall);
     - ``submit(task)`` and ``poll(timeout)``: hand a unit over; collect finished ones (a unit
@@ -172,7 +181,7 @@ class Executor:
     - ``finish()`` at the end of a run, ``abort()`` on Ctrl-C or an error (stop now).
     """
 
-    def start(self, specs: list[StageSpec]) -> None:
+    def start(self, specs: list[StageSpec], counts: dict[str, int] | None = None) -> None:
         pass
 
     def free_slots(self, spec: StageSpec) -> int:
@@ -200,7 +209,10 @@ class Executor:
     def map(self, tasks: list[UnitTask], on_result: Callable[[UnitResult], None]) -> None:
         """Run a fixed list of units (benchmarks, tests): the streaming calls in a loop."""
         queue = deque(tasks)
-        self.start(list({t.spec.name: t.spec for t in tasks}.values()))
+        counts: dict[str, int] = {}
+        for t in tasks:
+            counts[t.spec.name] = counts.get(t.spec.name, 0) + 1
+        self.start(list({t.spec.name: t.spec for t in tasks}.values()), counts)
         try:
             while queue or self.busy():
                 while queue and self.free_slots(queue[0].spec) > 0:
@@ -232,6 +244,11 @@ class SerialExecutor(Executor):
     def poll(self, timeout: float) -> list[UnitResult]:
         task, self._next = self._next, None
         return [execute_unit(task)] if task is not None else []
+
+    def stage_done(self, name: str) -> None:
+        from .models import drop_stage_models
+
+        drop_stage_models([name])
 
 
 def visible_gpus() -> list[str]:
@@ -292,8 +309,12 @@ class LocalProcessExecutor(Executor):
         self._retry: deque[UnitTask] = deque()
         self._attempts: dict[tuple[str, str, str], int] = {}  # worker deaths per unit, until it is reported
 
-    def start(self, specs: list[StageSpec]) -> None:
+    def start(self, specs: list[StageSpec], counts: dict[str, int] | None = None) -> None:
         self._pin_gpus = any(s.resources.gpus > 0 for s in specs)
+        self._finished = set()
+
+    def stage_done(self, name: str) -> None:
+        self._finished.add(name)  # the next units sent tell their worker to drop its models
 
     def _new_pool(self) -> ProcessPoolExecutor:
         ctx = mp.get_context("spawn")
@@ -316,13 +337,15 @@ class LocalProcessExecutor(Executor):
             self._pin_gpus = task.spec.resources.gpus > 0
         if self._pool is None:
             self._pool = self._new_pool()
+        if self._finished and set(task.finished_stages) != self._finished:
+            task = replace(task, finished_stages=tuple(sorted(self._finished)))
         try:
             self._pending[self._pool.submit(run_unit_logged, task, self._attempts.get(_unit_key(task), 0) + 1)] = task
         except BrokenProcessPool:
             self._retry.append(task)  # resubmitted to a fresh pool by poll()
 
     def poll(self, timeout: float) -> list[UnitResult]:
-        if self._retry and not self._pending:
+        if self._retry and (self._pool is None or self._broken()):
             self._replace_pool()
         while self._retry and self._pool is not None and not self._broken():
             self.submit(self._retry.popleft())

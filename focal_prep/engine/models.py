@@ -25,6 +25,8 @@ T = TypeVar("T")
 _CACHE: dict[str, Any] = {}
 _LOCK = threading.Lock()
 BUILDS: Counter[str] = Counter()  # "<kind>:<key hash>" -> builds in this process (tests count these)
+_USERS: dict[str, set[str]] = {}  # key -> stages whose units used it
+_STAGE = threading.local()  # the stage whose unit this thread runs (set by the executor)
 
 
 def shared_model(key: Any, build: Callable[[], T]) -> T:
@@ -36,13 +38,42 @@ def shared_model(key: Any, build: Callable[[], T]) -> T:
         if k not in _CACHE:
             _CACHE[k] = build()
             BUILDS[f"{kind}:{k[:12]}"] += 1
+        _USERS.setdefault(k, set()).add(getattr(_STAGE, "name", ""))
         return _CACHE[k]
+
+
+def set_current_stage(name: str) -> None:
+    """Which stage's unit this thread runs now (models built are charged to it)."""
+    _STAGE.name = name
+
+
+def drop_stage_models(finished: set[str] | list[str] | tuple[str, ...]) -> int:
+    """Drop the components only finished stages used. A worker runs units of several stages
+    side by side (geometry and motion), so it holds their models together; once a stage has
+    no units left, its models go, as they did when each stage had its own workers. Returns
+    how many were dropped."""
+    finished = set(finished)
+    with _LOCK:
+        gone = [k for k, users in _USERS.items() if k in _CACHE and users and users <= finished]
+        for k in gone:
+            del _CACHE[k]
+            del _USERS[k]
+    if gone:
+        import gc
+        import sys
+
+        gc.collect()
+        torch = sys.modules.get("torch")
+        if torch is not None and torch.cuda.is_available():
+            torch.cuda.empty_cache()
+    return len(gone)
 
 
 def clear_models() -> None:
     """Drop every cached component (tests; freeing GPU memory between stages)."""
     with _LOCK:
         _CACHE.clear()
+        _USERS.clear()
 
 
 def worker_device(prefer: str = "auto") -> str:

@@ -231,6 +231,8 @@ class RayExecutor(Executor):
         self._lanes: dict[str, _Lane] = {}
         self._in_flight: dict[Any, tuple[_Lane, _Attempt]] = {}
         self._cluster_res: dict[str, float] = {}
+        self._left: dict[str, int] = {}  # units per stage not yet returned (caps a pool's size)
+        self._finished: set[str] = set()
 
     @classmethod
     def from_config(cls, cfg: Any, pool_size: int | None = None) -> "RayExecutor":
@@ -289,7 +291,7 @@ class RayExecutor(Executor):
 
     # -- lanes and the cluster's resources
 
-    def start(self, specs: list[StageSpec]) -> None:
+    def start(self, specs: list[StageSpec], counts: dict[str, int] | None = None) -> None:
         """Connect, and check that one unit of every stage fits the cluster (a ConfigError
         before any unit runs). Nothing to run (a finished run again): no cluster needed."""
         if not specs:
@@ -298,6 +300,7 @@ class RayExecutor(Executor):
         self._cluster_res = self._cluster()
         self._specs = {s.name: s for s in specs}
         self._active = set(self._specs)
+        self._left = dict(counts or {})
         for s in specs:
             self._lane(s)
 
@@ -357,7 +360,9 @@ class RayExecutor(Executor):
         if self.pool_size is not None:
             return self.pool_size
         sharing = max(1, sum(1 for n in self._active if self._lanes.get(n) is not None and self._lanes[n].use_actors))
-        return max(1, fitting_count(lane.demand, self._cluster_res) // sharing)
+        target = max(1, fitting_count(lane.demand, self._cluster_res) // sharing)
+        left = self._left.get(lane.spec.name)
+        return max(1, min(target, left)) if left is not None else target  # no idle actors beyond the work
 
     def _grow(self, lane: _Lane) -> None:
         if not lane.use_actors or lane.spec.name not in self._active:
@@ -395,6 +400,8 @@ class RayExecutor(Executor):
 
     def _send(self, lane: _Lane, a: _Attempt) -> None:
         ray = self._ray
+        if self._finished and set(a.task.finished_stages) != self._finished:  # workers drop those stages' models
+            a.task = replace(a.task, finished_stages=tuple(sorted(self._finished)))
         # the episode list (dataset units only) goes through the object store, not the call
         episodes = ray.put(a.task.context.episodes) if a.task.context.episodes else []
         task = replace(a.task, context=replace(a.task.context, episodes=[])) if a.task.context.episodes else a.task
@@ -410,6 +417,8 @@ class RayExecutor(Executor):
     def poll(self, timeout: float) -> list[UnitResult]:
         ray = self._ray
         for lane in self._lanes.values():  # retries first (their slots were freed by the failure)
+            if lane.retry and lane.use_actors and not lane.pool:
+                self._grow(lane)  # every actor died: new ones for the retries
             while lane.retry and (not lane.use_actors or lane.pool):
                 self._send(lane, lane.retry.popleft())
         if not self._in_flight:
@@ -426,6 +435,8 @@ class RayExecutor(Executor):
             res = self._settle(lane, a, ref)
             if res is not None:
                 results.append(res)
+                if lane.spec.name in self._left:
+                    self._left[lane.spec.name] -= 1
         return results
 
     def _settle(self, lane: _Lane, a: _Attempt, ref: Any) -> UnitResult | None:
@@ -465,6 +476,7 @@ class RayExecutor(Executor):
     def stage_done(self, name: str) -> None:
         """No more units of this stage: its actors go, their resources to the others."""
         self._active.discard(name)
+        self._finished.add(name)
         lane = self._lanes.get(name)
         if lane is not None and lane.use_actors and self._ray is not None:
             self._kill_pool(lane)
@@ -480,6 +492,8 @@ class RayExecutor(Executor):
         self._in_flight.clear()
         self._lanes.clear()
         self._active.clear()
+        self._finished.clear()
+        self._left.clear()
         self._cluster_res = {}
 
 

@@ -24,7 +24,11 @@ class RunReport:
     cached: dict[str, int] = field(default_factory=dict)
     excluded: dict[int, str] = field(default_factory=dict)
     blocked: list[tuple[str, str, str]] = field(default_factory=list)
+    # a stage's unit time (summed over its units: its cost, whatever ran beside it) and its
+    # wall span (first unit started to last unit ended: stages overlap, so these overlap too)
     seconds_per_stage: dict[str, float] = field(default_factory=dict)
+    wall_per_stage: dict[str, float] = field(default_factory=dict)
+    wall_s: float = 0.0
 
     @property
     def failures(self) -> list[UnitResult]:
@@ -40,6 +44,8 @@ class RunReport:
             "ran": {s: sum(1 for r in self.results if r.stage == s and r.status == "ok") for s in self.seconds_per_stage},
             "cached": self.cached,
             "seconds_per_stage": {k: round(v, 3) for k, v in self.seconds_per_stage.items()},
+            "wall_per_stage": {k: round(v, 3) for k, v in self.wall_per_stage.items()},
+            "wall_s": round(self.wall_s, 3),
             "failures": [{"stage": r.stage, "unit": r.unit, "message": r.message} for r in self.failures],
             "excluded": {str(k): v for k, v in sorted(self.excluded.items())},
             "blocked": [{"stage": s, "unit": u, "reason": why} for s, u, why in self.blocked],
@@ -49,7 +55,9 @@ class RunReport:
         lines = []
         for s, secs in self.seconds_per_stage.items():
             ran = sum(1 for r in self.results if r.stage == s and r.status == "ok")
-            lines.append(f"  {s}: {ran} ran, {self.cached.get(s, 0)} cached ({secs:.1f}s)")
+            lines.append(f"  {s}: {ran} ran, {self.cached.get(s, 0)} cached ({secs:.1f}s of unit time)")
+        if self.wall_s:
+            lines.append(f"  wall time {self.wall_s:.1f}s")
         for ep, why in sorted(self.excluded.items()):
             lines.append(f"  EXCLUDED episode {ep}: {why}")
         for r in self.failures:
@@ -80,6 +88,7 @@ def run_plan(plan: Plan, executor: Executor | None = None, progress: bool = True
     finally:
         sched.release_claims()
     executor.finish()
+    sched.report.wall_s = time.perf_counter() - sched.t0
     return sched.report
 
 
@@ -101,13 +110,14 @@ class _Scheduler:
         self.held: set[Key] = set()
         self.done_dirs: dict[str, dict[int | None, Any]] = {n: {} for n in plan.selected}
         self.fps: dict[str, dict[int | None, str]] = {n: {u.episode: u.fingerprint for u in plan.units[n]} for n in plan.selected}
-        self.failed_eps: dict[int, str] = {}
+        self.failed_eps: dict[int, str] = {}  # a failure blocks only the units that read its output
         # the excluded reason kept is the earliest stage's (plan order), whichever unit ends first
         self.rank = {n: i for i, n in enumerate(plan.selected)}
         self.excluded_rank: dict[int, int] = {}
         self.began: dict[str, float] = {}
         self.ep_info = plan.episode_info
         self.report.seconds_per_stage = {n: 0.0 for n in plan.selected}
+        self.report.wall_per_stage = {n: 0.0 for n in plan.selected}
         self.report.cached = {n: 0 for n in plan.selected}
         self.to_run = sum(1 for u in self.units.values() if u.status == "run")
         self.bar = tqdm(total=self.to_run, desc="units", unit="unit", disable=not progress or not self.to_run, leave=False)
@@ -131,7 +141,8 @@ class _Scheduler:
             n_cleaned = self.store.clean_temporaries(name)
             if n_cleaned:
                 log.info("%s: removed %d temporary folders left by an interrupted run", name, n_cleaned, extra={"stage": name, "episode": "-"})
-        self.executor.start([self.specs[n] for n in self.plan.selected if any(u.status == "run" for u in self.plan.units[n])])
+        to_run = {n: sum(1 for u in self.plan.units[n] if u.status == "run") for n in self.plan.selected}
+        self.executor.start([self.specs[n] for n in self.plan.selected if to_run[n]], {n: c for n, c in to_run.items() if c})
         resolved: list[tuple[Key, str]] = []
         for key, u in self.units.items():
             self.left[key[0]] += 1
@@ -194,9 +205,6 @@ class _Scheduler:
     def _start(self, key: Key) -> None:
         name, ep = key
         u = self.units[key]
-        if ep is not None and ep in self.failed_eps:  # the episode failed elsewhere: don't spend on it
-            self._block(key, f"upstream failed: {self.failed_eps[ep]}")
-            return
         if ep is not None and ep in self.report.excluded and self.excluded_rank[ep] < self.rank[name]:
             # excluded by an earlier stage; one after this one must not stop this unit, whose
             # own exclusion (if any) is the reason that counts
@@ -248,6 +256,7 @@ class _Scheduler:
     def _on_result(self, r: UnitResult) -> None:
         key = (r.stage, r.episode)
         self.report.results.append(r)
+        self.report.seconds_per_stage[r.stage] += r.seconds
         self.bar.update(1)
         u = self.units[key]
         self.store.release_claim(r.stage, u.unit, u.fingerprint)
@@ -298,7 +307,7 @@ class _Scheduler:
         self.left[name] -= 1
         if self.left[name] == 0:
             if name in self.began:
-                self.report.seconds_per_stage[name] = time.perf_counter() - self.began[name]
+                self.report.wall_per_stage[name] = time.perf_counter() - self.began[name]
             self.executor.stage_done(name)
         for d in self.dependents.pop(key, []):
             if self.state.get(d) != "pending":

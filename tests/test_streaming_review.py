@@ -105,7 +105,7 @@ def test_an_episode_excluded_earlier_fails_when_the_policy_is_now_fail(demo_copy
     import json
 
     cfg = load_run_config(demo_copy(on_bad_episode="exclude"))
-    gt = cfg.path(cfg.stages.annotate.manual.path)
+    gt = cfg.path(cfg.stages.annotate.path)
     d = json.loads(gt.read_text())
     d["episodes"]["1"][1]["start"] = 0  # goes backwards
     gt.write_text(json.dumps(d))

@@ -1,8 +1,9 @@
 """Ctrl-C during ``focal-prep run --workers 2`` on the robosuite demo: how long the run takes
 to stop, what it leaves, and whether a rerun finishes with the same bytes as a clean run.
 
-1. a clean run (``--workers 2``) into one output root: the reference release;
-2. a second run into a fresh root; once its teachers are running (a geometry or motion
+1. a clean run (``--workers 2``): the reference release (then its output root is deleted:
+   the manifest records the resolved config, output root included);
+2. the same command again; once its teachers are running (a geometry or motion
    claim exists), SIGINT to its process group, as a terminal's Ctrl-C does; the time from
    the signal to its exit, its exit code, the worker processes left;
 3. a rerun of the same command: its wall time, and whether its release is byte-identical
@@ -57,21 +58,21 @@ def main() -> None:
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp())
     raw = yaml.safe_load((ROOT / "manifests/demo/robosuite.yaml").read_text())
-    cfgs = {}
-    for name in ("clean", "interrupted"):
-        raw["output_root"] = str(tmp / name)
-        cfgs[name] = ROOT / "manifests/demo" / f".bench-ctrlc-{name}-{os.getpid()}.yaml"
-        cfgs[name].write_text(yaml.safe_dump(raw))
+    raw["output_root"] = str(tmp / "out")
+    cfg = ROOT / "manifests/demo" / f".bench-ctrlc-{os.getpid()}.yaml"
+    cfg.write_text(yaml.safe_dump(raw))
+    cfgs = {"clean": cfg, "interrupted": cfg}
     try:
         t0 = time.perf_counter()
         p = run_cmd(cfgs["clean"], args.workers)
         out = p.communicate()[0]
         assert p.returncode == 0, out
         t_clean = time.perf_counter() - t0
-        ref = release_digest(tmp / "clean")
+        ref = release_digest(tmp / "out")
+        shutil.rmtree(tmp / "out")
 
         p = run_cmd(cfgs["interrupted"], args.workers, start_new_session=True)
-        cache = tmp / "interrupted" / "cache"
+        cache = tmp / "out" / "cache"
         while p.poll() is None and not (list(cache.glob("geometry/*/.claim-*")) or list(cache.glob("motion/*/.claim-*"))):
             time.sleep(0.05)
         time.sleep(args.after)
@@ -87,15 +88,19 @@ def main() -> None:
         out2 = r.communicate()[0]
         assert r.returncode == 0, out2
         t_rerun = time.perf_counter() - t0
-        same = release_digest(tmp / "interrupted") == ref
+        same = release_digest(tmp / "out") == ref
         print(f"robosuite demo, --workers {args.workers}; {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}")
         print(f"  clean run                   {t_clean:7.2f} s   release sha256 {ref[:12]}")
         print(f"  SIGINT -> exit              {t_stop:7.2f} s   exit code {p.returncode}   processes left {left}   temporaries left {tmps}")
         print(f"  rerun                       {t_rerun:7.2f} s   same release bytes as the clean run: {same}")
-        assert p.returncode == 130 and same
+        if p.returncode != 130 or not same:
+            print(out[-3000:])
+            keep = Path(tempfile.mkdtemp(prefix="ctrlc-kept-"))
+            shutil.copytree(tmp, keep, dirs_exist_ok=True)
+            print(f"outputs kept in {keep}")
+            raise SystemExit(1)
     finally:
-        for c in cfgs.values():
-            c.unlink(missing_ok=True)
+        cfg.unlink(missing_ok=True)
         shutil.rmtree(tmp, ignore_errors=True)
 
 

@@ -347,9 +347,10 @@ def _task(plan: Plan, spec, u, final, ep_info, done_dirs, fps, report) -> UnitTa
         episodes=[] if episode_unit else list(plan.episodes),
         upstream={n: done_dirs[n][u.episode] for n in spec.needs if plan.spec(n).unit == "episode" and episode_unit}
         | {n: done_dirs[n][None] for n in spec.needs if plan.spec(n).unit == "dataset"},
-        upstream_all={} if episode_unit else {n: {e: d for e, d in done_dirs[n].items() if e is not None} for n in spec.needs if plan.spec(n).unit == "episode"},
+        # in episode order, never in the order units happened to finish (a release's bytes follow it)
+        upstream_all={} if episode_unit else {n: dict(sorted((e, d) for e, d in done_dirs[n].items() if e is not None)) for n in spec.needs if plan.spec(n).unit == "episode"},
         upstream_fingerprints={} if episode_unit else {n: fps[n][None] if plan.spec(n).unit == "dataset" else {str(k): v for k, v in fps[n].items()} for n in spec.needs},
-        excluded={} if episode_unit else dict(report.excluded),
+        excluded={} if episode_unit else dict(sorted(report.excluded.items())),
     )
     # on_bad_episode excludes episodes: a dataset unit's DataError is a failure (it has no output to read)
     return UnitTask(spec, u.unit, u.fingerprint, u.inputs, final, ctx, plan.config.on_bad_episode == "exclude" and episode_unit)

@@ -82,7 +82,7 @@ def context(tmp: Path, n: int, stage: str):
     ups |= {s: {0: cache / s / "ep_000000/x"} for s in ("geometry", "motion", "masks")}
     out = cache / stage / "dataset/x"
     out.mkdir(parents=True, exist_ok=True)
-    fps = {s: {str(e): "f" for e in range(n)} for s in ("ingest", "annotate", "masks", "geometry", "motion", "pool")} | {"stats": "s"}
+    fps = {s: {str(e): f"{e:064x}" for e in range(n)} for s in ("ingest", "annotate", "masks", "geometry", "motion", "pool")} | {"stats": "5" * 64}
     return cfg, UnitContext(stage=stage, config=cfg, out_dir=out, params={"std_floor": 1e-6, "split": cfg.split.model_dump(mode="json"), "train_split": "train"},
                             episodes=eps, upstream={"stats": cache / "stats/dataset/x"}, upstream_all=ups, upstream_fingerprints=fps, fingerprint="0" * 64)
 

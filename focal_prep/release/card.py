@@ -29,7 +29,6 @@ def dataset_card(manifest: dict[str, Any]) -> str:
     """Markdown describing a release: what it is, counts, teachers, scopes, statistics, loading."""
     m = manifest
     src, tg, counts, st = m["source"], m["targets"], m["counts"], m["statistics"]
-    eps = src.get("episodes", [])
     excluded = m.get("excluded_episodes", {})
     scopes = tg.get("scopes", ["subtask", "task", "full"])
     name, version = m["name"], m["version"]
@@ -51,14 +50,13 @@ def dataset_card(manifest: dict[str, Any]) -> str:
         "",
         "## Counts",
         "",
-        f"{len(eps)} episodes ({len(excluded)} excluded), {counts['rows']:,} rows (one per source frame).",
+        f"{m['episodes']['count']:,} episodes ({len(excluded)} excluded), {counts['rows']:,} rows (one per source frame).",
         "",
         "| split | episodes | rows |",
         "| --- | ---: | ---: |",
     ]
-    for split, members in sorted(m.get("splits", {}).items()):
-        rows = sum(e["length"] for e in eps if e["episode_index"] in set(members))
-        out.append(f"| {split} | {len(members)} | {rows:,} |")
+    for split, sc in sorted(m.get("splits", {}).items()):
+        out.append(f"| {split} | {sc['episodes']:,} | {sc['rows']:,} |")
     out += ["", "Valid rows (a row is valid when its mask has mass; motion also needs a complete clip):", "",
             "| branch | " + " | ".join(scopes) + " |", "| --- |" + " ---: |" * len(scopes)]
     for branch in ("geometry", "motion"):
@@ -88,7 +86,7 @@ def dataset_card(manifest: dict[str, Any]) -> str:
         "## Statistics",
         "",
         f"Mean and population std (float64, floored at {st.get('std_floor')}) over the valid rows of the train "
-        f"split (episodes {st.get('train_episodes')}), in `stats.npz` as `<branch>|<scope>|mean` and `|std`. "
+        f"split ({st.get('train_episodes', {}).get('count', 0):,} episodes, listed by `split` in `episodes.parquet`), in `stats.npz` as `<branch>|<scope>|mean` and `|std`. "
         "The loaders standardize with them unless asked for raw values.",
         "",
         "| branch | scope | train rows | usable | floored dims |",
@@ -99,14 +97,16 @@ def dataset_card(manifest: dict[str, Any]) -> str:
             b = per.get(s, {})
             out.append(f"| {branch} | {s} | {b.get('count', 0):,} | {'yes' if b.get('usable') else 'no'} | {len(b.get('floored_dims', []))} |")
     shards = m.get("shards", [])
-    total = sum(s["bytes"] for s in shards) + m["rows"]["bytes"] + m["statistics_file"]["bytes"]
+    total = sum(s["bytes"] for s in shards) + m["rows"]["bytes"] + m["episodes"]["bytes"] + m["statistics_file"]["bytes"]
     out += [
         "",
         "## Files",
         "",
-        "- `manifest.json`: provenance, counts, statistics and the SHA-256 of every file",
+        "- `manifest.json`: provenance, counts, statistics and the SHA-256 of every file (its size does not grow with the dataset)",
         f"- `rows.parquet`: {m['rows']['count']:,} rows keyed by `episode_index`, `frame_index` (and the source's `index`): "
         "split, subtask index and text, entities, validity and mask mass per branch and scope",
+        f"- `episodes.parquet`: {m['episodes']['count']:,} rows, one per source episode: length, global start, content fingerprint, "
+        "split, task, exclusion, every per-episode stage fingerprint and the annotation's provenance",
         "- `stats.npz`: the statistics above",
         f"- `shards/`: {len(shards)} float32 `.npy` files (raw targets, row ranges in the manifest)",
         f"- total {_size(total)}; check everything with `focal-prep verify {rel}`",

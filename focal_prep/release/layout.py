@@ -5,9 +5,16 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-SCHEMA_VERSION = "focal-prep/release@1"
+SCHEMA_VERSION = "focal-prep/release@2"
+# @1 kept every episode's fingerprint, annotation provenance, stage fingerprints and split
+# membership inside manifest.json (which then grew with the dataset); @2 moved them into
+# episodes.parquet.
+OLDER_SCHEMAS = ("focal-prep/release@1",)
 MANIFEST = "manifest.json"
 ROWS = "rows.parquet"
+EPISODES = "episodes.parquet"
+ROW_GROUP_ROWS = 16384  # rows.parquet: row groups of whole episodes, closed at this many rows
+EPISODE_GROUP_ROWS = 4096  # episodes.parquet: episodes per row group
 STATS = "stats.npz"
 SHARD_DIR = "shards"
 BRANCH_DIMS = {"geometry": 2048, "motion": 256}
@@ -17,6 +24,22 @@ SCHEMA_FILE = Path(__file__).with_name("manifest.schema.json")
 
 def shard_name(branch: str, scope: str, n: int) -> str:
     return f"{SHARD_DIR}/{branch}_{scope}-{n:05d}.npy"
+
+
+def fingerprint_column(stage: str) -> str:
+    """The episodes.parquet column holding a per-episode stage's fingerprints."""
+    return f"fingerprint_{stage}"
+
+
+def episode_fingerprints_digest(pairs) -> str:
+    """SHA-256 of one per-episode stage's fingerprints, ``"<episode>:<fingerprint>\\n"`` in
+    episode order: the manifest pins the column with it, verify re-derives it chunk by chunk."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for ep, fp in pairs:
+        h.update(f"{int(ep)}:{fp}\n".encode())
+    return h.hexdigest()
 
 
 def load_schema() -> dict:

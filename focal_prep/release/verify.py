@@ -21,7 +21,8 @@ import pyarrow.parquet as pq
 from ..hashing import sha256_file, sha256_json
 from ..math.schedule import clip_frames
 from ..math.stats import Moments, finalize
-from .layout import BRANCH_DIMS, MANIFEST, ROWS, SCOPES, STATS
+from .layout import (BRANCH_DIMS, EPISODES, MANIFEST, OLDER_SCHEMAS, ROWS, SCHEMA_VERSION, SCOPES, STATS, episode_fingerprints_digest,
+                     fingerprint_column)
 from .schema import schema_errors
 
 DIGEST_FIELD = "manifest_digest"
@@ -76,6 +77,13 @@ def verify_release(path: Path, config: str | Path | None = None, stats_rtol: flo
     except json.JSONDecodeError as e:
         rep.add("manifest is JSON", False, str(e))
         return rep
+    found = man.get("schema_version") if isinstance(man, dict) else None
+    if found != SCHEMA_VERSION:
+        why = (f"{found} is an older release layout (per-episode provenance inside manifest.json); this focal-prep reads {SCHEMA_VERSION}: "
+               "verify it with the focal-prep version that wrote it (manifest code.focal_prep), or rebuild the release"
+               if found in OLDER_SCHEMAS else f"{found!r} is not a release schema this focal-prep knows (it reads {SCHEMA_VERSION})")
+        rep.add("manifest schema version", False, why)
+        return rep
     errs = schema_errors({k: v for k, v in man.items() if k != DIGEST_FIELD})
     if not rep.add("manifest matches schema", not errs, "; ".join(errs[:5])):
         return rep
@@ -85,7 +93,7 @@ def verify_release(path: Path, config: str | Path | None = None, stats_rtol: flo
 
     # ------------------------------------------------------------ files
     files_ok = True
-    for f in [man["rows"], man["statistics_file"], *([man["card"]] if "card" in man else []), *man["shards"]]:
+    for f in [man["rows"], man["episodes"], man["statistics_file"], *([man["card"]] if "card" in man else []), *man["shards"]]:
         p = root / f["path"]
         if not p.exists():
             files_ok = rep.add(f"file {f['path']}", False, "missing") and files_ok
@@ -96,20 +104,26 @@ def verify_release(path: Path, config: str | Path | None = None, stats_rtol: flo
             continue
         digest = sha256_file(p)
         files_ok = rep.add(f"file {f['path']}", digest == f["sha256"], "" if digest == f["sha256"] else f"SHA-256 {digest[:12]} != manifest {f['sha256'][:12]} (corrupted, or from another release)") and files_ok
-    listed = {f["path"] for f in [man["rows"], man["statistics_file"], *man["shards"]]} | {MANIFEST}
+    listed = {f["path"] for f in [man["rows"], man["episodes"], man["statistics_file"], *man["shards"]]} | {MANIFEST}
     if "card" in man:
         listed.add(man["card"]["path"])
     extra = sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file() and str(p.relative_to(root)) not in listed)
     rep.add("no files the manifest does not list", not extra, f"{len(extra)} unlisted: {', '.join(extra[:5])}" if extra else "")
-    if not files_ok:
+    # ------------------------------------------------------------ rows (numeric columns as NumPy; strings stay Arrow)
+    try:
+        table = pq.read_table(root / ROWS, columns=[c for c in ROW_COLUMNS if c not in ("split", "task")], memory_map=True)
+        text = pq.read_table(root / ROWS, columns=["split", "task"], memory_map=True)
+    except Exception as e:  # a damaged or foreign table
+        rep.add(f"{ROWS} readable", False, f"{type(e).__name__}: {e}")
         return rep
-
-    # ------------------------------------------------------------ rows
-    table = pq.read_table(root / ROWS)
-    cols = {c: table[c].to_numpy(zero_copy_only=False) for c in table.column_names if not c.startswith("geometry_view") and c != "entities"}
+    cols = {c: table[c].to_numpy(zero_copy_only=False) for c in ROW_COLUMNS if not c.startswith(("geometry_view", "split", "task"))}
     n = table.num_rows
+    # ------------------------------------------------------------ episodes.parquet (row group by row group), against the rows
+    eps = _check_episodes(rep, root, man, cols, text)  # runs even when a hash failed, to name the episode
+    if not files_ok or eps is None:
+        return rep
     rep.add("row count", n == man["rows"]["count"] == man["counts"]["rows"], f"table {n}, manifest {man['rows']['count']}/{man['counts']['rows']}")
-    _check_row_coverage(rep, man, cols)
+    _check_row_coverage(rep, eps, cols)
 
     # ------------------------------------------------------------ shards
     targets: dict[tuple[str, str], list[tuple[int, int, Path]]] = {}  # shard by shard: memory stays at one shard
@@ -139,18 +153,16 @@ def verify_release(path: Path, config: str | Path | None = None, stats_rtol: flo
     geo_view_mass = {s: _list_col(table, f"geometry_view_mass_{s}") for s in SCOPES}
     geo_view_valid = {s: _list_col(table, f"geometry_view_valid_{s}") for s in SCOPES}
     H, K = man["targets"]["motion"]["horizon"], man["targets"]["motion"]["clip_frames"]
-    lengths = {e["episode_index"]: e["length"] for e in man["source"]["episodes"]}
     ep_col, fr_col = cols["episode_index"], cols["frame_index"]
     # a clip is complete when its last frame t + round(K*H/K) = t + H exists: frame < length - H
-    ep_len = np.array([lengths.get(int(e), -1) for e in np.unique(ep_col)], np.int64) if n else np.zeros(0, np.int64)
-    row_len = ep_len[np.searchsorted(np.unique(ep_col), ep_col)] if n else np.zeros(0, np.int64)
+    row_len = _per_row(eps["episode_index"], eps["length"], ep_col)
     last = max(clip_frames(0, H, K))
     expect_complete = (fr_col >= 0) & (fr_col + last < row_len) & ~cols["excluded"].astype(bool)  # an excluded episode has no clips
     rep.add("clip schedule", np.array_equal(cols["motion_clip_complete"].astype(bool), expect_complete),
             f"{int((cols['motion_clip_complete'].astype(bool) != expect_complete).sum())} rows disagree with t + round(k*H/K) < length")
     excluded = cols["excluded"].astype(bool)
-    train_eps = set(man["statistics"]["train_episodes"])
-    in_train = np.isin(ep_col, list(train_eps))
+    train_eps = eps["episode_index"][eps["train"]]
+    in_train = np.isin(ep_col, train_eps)
     moments: dict[tuple[str, str], Moments] = {}
     for b in BRANCH_DIMS:
         for s in SCOPES:
@@ -160,8 +172,8 @@ def verify_release(path: Path, config: str | Path | None = None, stats_rtol: flo
             m = Moments.empty(BRANCH_DIMS[b])
             for start, stop, path in targets[(b, s)]:
                 x = np.load(path, mmap_mode="r")
-                for a in range(0, stop - start, 8192):  # bounded chunks of one shard
-                    chunk = np.asarray(x[a : a + 8192])
+                for a in range(0, stop - start, CHUNK_ROWS):  # bounded chunks of one shard
+                    chunk = np.asarray(x[a : a + CHUNK_ROWS])
                     r0 = start + a
                     r1 = r0 + len(chunk)
                     finite[r0:r1] = np.isfinite(chunk).all(axis=1)
@@ -188,8 +200,10 @@ def verify_release(path: Path, config: str | Path | None = None, stats_rtol: flo
     # ------------------------------------------------------------ statistics
     with np.load(root / STATS) as z:
         stats = {k: z[k] for k in z.files}
-    split_train = set(man["splits"].get("train", [])) - {int(k) for k in man["excluded_episodes"]}
-    rep.add("statistics: train episodes", train_eps == split_train, f"statistics used {sorted(train_eps)[:20]}, train split is {sorted(split_train)[:20]}")
+    want = man["statistics"]["train_episodes"]
+    got = {"count": int(len(train_eps)), "digest": episode_fingerprints_digest((e, "train") for e in train_eps)}
+    rep.add("statistics: train episodes", got == want, "" if got == want else
+            f"statistics used {want['count']} episodes, {EPISODES} has {got['count']} non-excluded train episodes" + (" (same count, other episodes)" if got["count"] == want["count"] else ""))
     floor = man["statistics"]["std_floor"]
     for b in BRANCH_DIMS:
         for s in SCOPES:
@@ -216,6 +230,115 @@ def verify_release(path: Path, config: str | Path | None = None, stats_rtol: flo
     return rep
 
 
+CHUNK_ROWS = 2048  # target rows per step of the value checks (2048 x 2048 float64 = 32 MB)
+ROW_COLUMNS = ["episode_index", "frame_index", "index", "split", "excluded", "task", "motion_clip_complete",
+               *[f"{b}_{k}_{s}" for s in SCOPES for b, k in (("geometry", "valid"), ("motion", "valid"), ("motion", "mass"))],
+               *[f"geometry_view_{k}_{s}" for s in SCOPES for k in ("valid", "mass")]]
+
+
+def _per_row(keys: np.ndarray, values: np.ndarray, ep_col: np.ndarray, missing: int = -1) -> np.ndarray:
+    """values[k] for each row's episode (keys sorted); ``missing`` where the episode is unknown."""
+    if not len(ep_col):
+        return np.zeros(0, np.int64)
+    pos = np.clip(np.searchsorted(keys, ep_col), 0, max(len(keys) - 1, 0))
+    known = (keys[pos] == ep_col) if len(keys) else np.zeros(len(ep_col), bool)
+    return np.where(known, values[pos] if len(keys) else missing, missing)
+
+
+def _check_episodes(rep: VerifyReport, root: Path, man: dict[str, Any], cols: dict[str, np.ndarray], text) -> dict[str, np.ndarray] | None:
+    """episodes.parquet, one row group at a time: its schema and order, the per-episode stage
+    fingerprints against the manifest's digests, exclusions and split counts against the
+    manifest, and length, global start, split, task and exclusion against rows.parquet.
+    Returns the NumPy columns the row checks need (3 integers and 2 flags per episode)."""
+    import pyarrow.compute as pc
+
+    path = root / EPISODES
+    try:
+        pf = pq.ParquetFile(path)
+    except Exception as e:
+        rep.add(f"{EPISODES} readable", False, f"{type(e).__name__}: {e}")
+        return None
+    per_ep = {k: v for k, v in man["stage_fingerprints"].items() if isinstance(v, dict)}
+    need = ["episode_index", "length", "global_from", "split", "task", "excluded", *[v["episodes_column"] for v in per_ep.values()]]
+    missing = [c for c in need if c not in pf.schema_arrow.names]
+    if not rep.add(f"{EPISODES}: columns", not missing, f"missing {missing}" if missing else ""):
+        return None
+    digests = {k: __import__("hashlib").sha256() for k in per_ep}
+    out: dict[str, list[np.ndarray]] = {k: [] for k in ("episode_index", "length", "global_from", "excluded", "train")}
+    problems: list[str] = []
+    splits: dict[str, dict[str, int]] = {}
+    excluded_found: dict[str, str] = {}
+    ep_col = cols["episode_index"].astype(np.int64)
+    prev = -1
+    for g in range(pf.num_row_groups):
+        t = pf.read_row_group(g, columns=need)
+        idx = t["episode_index"].to_numpy().astype(np.int64)
+        length = t["length"].to_numpy().astype(np.int64)
+        gfrom = t["global_from"].to_numpy().astype(np.int64)
+        exc = t["excluded"].is_valid().to_numpy(zero_copy_only=False)
+        order = np.diff(np.concatenate([[prev], idx]))
+        if len(idx) and (order <= 0).any():
+            problems.append(f"episode {int(idx[np.argmax(order <= 0)])}: episodes are not in increasing order (or repeated)")
+        prev = int(idx[-1]) if len(idx) else prev
+        for stage, h in digests.items():
+            for e, fp in zip(idx.tolist(), t[per_ep[stage]["episodes_column"]].to_pylist()):
+                if fp is not None:  # an episode the stage has no unit for
+                    h.update(f"{e}:{fp}\n".encode())
+        for e, why in zip(idx[exc].tolist(), t["excluded"].filter(t["excluded"].is_valid()).to_pylist()):
+            excluded_found[str(e)] = why
+        for sp, c in zip(*pc.value_counts(t["split"]).flatten()):
+            splits.setdefault(sp.as_py(), {"episodes": 0, "rows": 0})["episodes"] += c.as_py()
+        for sp in splits:
+            splits[sp]["rows"] += int(length[pc.equal(t["split"], sp).to_numpy(zero_copy_only=False)].sum())
+        # against rows.parquet (sorted by episode): rows per episode, first global index, split, task, exclusion
+        lo, hi = np.searchsorted(ep_col, idx, "left"), np.searchsorted(ep_col, idx, "right")
+        bad = np.nonzero(hi - lo != length)[0]
+        if bad.size:
+            j = bad[0]
+            problems.append(f"episode {int(idx[j])}: length {int(length[j])}, {ROWS} has {int(hi[j] - lo[j])} rows ({bad.size} episodes disagree)")
+        has = np.nonzero(hi > lo)[0]
+        if has.size:
+            first = lo[has]
+            if (cols["index"][first] != gfrom[has]).any():
+                j = has[np.argmax(cols["index"][first] != gfrom[has])]
+                problems.append(f"episode {int(idx[j])}: global_from {int(gfrom[j])}, its first row in {ROWS} has index {int(cols['index'][lo[j]])}")
+            if (cols["excluded"][first].astype(bool) != exc[has]).any():
+                j = has[np.argmax(cols["excluded"][first].astype(bool) != exc[has])]
+                problems.append(f"episode {int(idx[j])}: excluded is {'set' if exc[j] else 'empty'}, {ROWS} says {'excluded' if not exc[j] else 'not excluded'}")
+            span = np.arange(lo[has[0]], hi[has[-1]])
+            owner = np.searchsorted(hi[has], span, "right")  # each row -> its episode in this group
+            for c in ("split", "task"):
+                mine = t[c].take(pa_array(has[owner]))
+                theirs = text[c].take(pa_array(span))
+                diff = pc.invert(pc.fill_null(pc.equal(mine, theirs), False)).to_numpy(zero_copy_only=False)
+                if diff.any():
+                    j = has[owner[np.argmax(diff)]]
+                    problems.append(f"episode {int(idx[j])}: {c} {t[c][int(j)].as_py()!r}, {ROWS} says {theirs[int(np.argmax(diff))].as_py()!r}")
+        out["episode_index"].append(idx)
+        out["length"].append(length)
+        out["global_from"].append(gfrom)
+        out["excluded"].append(exc)
+        out["train"].append(pc.equal(t["split"], "train").to_numpy(zero_copy_only=False) & ~exc)
+    arrays = {k: np.concatenate(v) if v else np.zeros(0, bool if k in ("excluded", "train") else np.int64) for k, v in out.items()}
+    rep.add(f"{EPISODES}: episode count", len(arrays["episode_index"]) == man["episodes"]["count"],
+            f"{len(arrays['episode_index'])} episodes, manifest says {man['episodes']['count']}")
+    rep.add(f"{EPISODES}: agrees with {ROWS}", not problems, "; ".join(problems[:5]))
+    bad_fp = [s for s, h in digests.items() if h.hexdigest() != per_ep[s]["digest"]]
+    rep.add(f"{EPISODES}: per-episode stage fingerprints", not bad_fp, f"{', '.join(bad_fp)}: column differs from the manifest's digest" if bad_fp else "")
+    rep.add(f"{EPISODES}: exclusions", excluded_found == man["excluded_episodes"],
+            "" if excluded_found == man["excluded_episodes"] else
+            f"episodes {sorted(set(excluded_found.items()) ^ set(man['excluded_episodes'].items()))[:5]} differ from the manifest's excluded_episodes")
+    splits = dict(sorted(splits.items()))
+    rep.add(f"{EPISODES}: split counts", splits == man["splits"], "" if splits == man["splits"] else f"{EPISODES} gives {splits}, manifest {man['splits']}")
+    return arrays
+
+
+def pa_array(x: np.ndarray):
+    import pyarrow as pa
+
+    return pa.array(np.asarray(x, np.int64))
+
+
 def _list_col(table, name: str) -> np.ndarray:
     """A list column with one entry per geometry view, as [rows, views] (columnar)."""
     col = table[name].combine_chunks()
@@ -239,13 +362,14 @@ def _rows_detail(cols: dict[str, np.ndarray], bad: np.ndarray) -> str:
     return f"{idx.size} rows, first: episode {int(cols['episode_index'][i])} frame {int(cols['frame_index'][i])}"
 
 
-def _check_row_coverage(rep: VerifyReport, man: dict[str, Any], cols: dict[str, np.ndarray]) -> None:
+def _check_row_coverage(rep: VerifyReport, eps: dict[str, np.ndarray], cols: dict[str, np.ndarray]) -> None:
     """One row per source frame, in (episode, frame) order, with the right global index;
     vectorised over the rows (no Python object per row)."""
-    eps = man["source"]["episodes"]
     ep_col, fr_col = cols["episode_index"].astype(np.int64), cols["frame_index"].astype(np.int64)
     code = (ep_col << 32) | fr_col
-    expected = np.concatenate([(np.int64(e["episode_index"]) << 32) | np.arange(e["length"], dtype=np.int64) for e in eps]) if eps else np.zeros(0, np.int64)
+    lengths = np.maximum(eps["length"], 0)
+    starts = np.repeat(np.cumsum(lengths) - lengths, lengths)
+    expected = (np.repeat(eps["episode_index"], lengths) << 32) | (np.arange(int(lengths.sum()), dtype=np.int64) - starts)
     expected.sort()
     detail = []
     if not np.array_equal(code, expected):
@@ -261,10 +385,8 @@ def _check_row_coverage(rep: VerifyReport, man: dict[str, Any], cols: dict[str, 
         if extra.size:
             detail.append(f"{extra.size} rows are not source frames (first: episode {split(extra[0])[0]} frame {split(extra[0])[1]})")
     rep.add("exactly one row per source frame", not detail, "; ".join(detail))
-    starts = {e["episode_index"]: e["global_from"] for e in eps}
-    known = np.isin(ep_col, list(starts))
-    gfrom = np.array([starts.get(int(e), -1) for e in np.unique(ep_col)], np.int64)
-    gidx = np.where(known, gfrom[np.searchsorted(np.unique(ep_col), ep_col)] + fr_col, -1)
+    gfrom = _per_row(eps["episode_index"], eps["global_from"], ep_col)
+    gidx = np.where(gfrom >= 0, gfrom + fr_col, -1)
     bad = gidx != cols["index"]
     rep.add("global index = episode start + frame", not bad.any(), _rows_detail(cols, bad))
     rep.add("rows ordered by (episode, frame)", bool(np.all(np.diff(code) >= 0)), "")
@@ -281,7 +403,10 @@ def _check_fingerprints(rep: VerifyReport, man: dict[str, Any], config_path: Pat
     mismatched = []
     for stage, fps in man["stage_fingerprints"].items():
         units = plan.units.get(stage, [])
-        now = {str(u.episode): u.fingerprint for u in units} if plan.spec(stage).unit == "episode" else (units[0].fingerprint if units else None)
+        if plan.spec(stage).unit == "episode":
+            now = {"episodes_column": fingerprint_column(stage), "digest": episode_fingerprints_digest(sorted((u.episode, u.fingerprint) for u in units))}
+        else:
+            now = units[0].fingerprint if units else None
         if now != fps:
             mismatched.append(stage)
     rel = plan.units.get("release", [])

@@ -6,14 +6,14 @@
 from __future__ import annotations
 
 import json
-from typing import Any
+from typing import Any, Iterator
 
-from ..atomic import LazyNpz
 from ..config import RunConfig
 from ..engine import Stage, UnitContext
 from ..errors import ConfigError
 from ..hashing import sha256_json
 from ..provenance import code_version, library_versions
+from ..release.layout import episode_fingerprints_digest, fingerprint_column
 from ..release.writer import write_release
 from .common import SCOPES, read_annotation
 
@@ -49,31 +49,32 @@ class ReleaseStage(Stage):
         if p is None:
             raise ConfigError(f"{cfg.source_path}: stages.release: no release configured (name and version)")
         final = self.release_dir(cfg)
-        episodes, ep_meta = [], []
-        for e in sorted(ctx.episodes, key=lambda e: e.episode_index):
-            ex = e.episode_index in ctx.excluded
-            info = json.loads((ctx.upstream_all["ingest"][e.episode_index] / "episode.json").read_text()) if not ex else e.summary()
-            split = cfg.split.split_of(e.episode_index)
-            episodes.append({
-                "info": info,
-                "split": split,
-                "views": list(cfg.views.geometry),
-                "annotation": None if ex else read_annotation(ctx.upstream_all["annotate"][e.episode_index]),
-                "geometry": None if ex else LazyNpz(ctx.upstream_all["pool"][e.episode_index] / "geometry.npz"),
-                "motion": None if ex else LazyNpz(ctx.upstream_all["pool"][e.episode_index] / "motion.npz"),
-            })
-            ep_meta.append({"episode_index": e.episode_index, "length": e.length, "global_from": e.global_from, "fingerprint": e.fingerprint,
-                            "split": split, "task": e.task, "excluded": ctx.excluded.get(e.episode_index)})
+        episode_fps = {k: v for k, v in ctx.upstream_fingerprints.items() if isinstance(v, dict)}  # per-episode stages
+        stage_fingerprints = {k: v if not isinstance(v, dict) else
+                              {"episodes_column": fingerprint_column(k),
+                               "digest": episode_fingerprints_digest(sorted((int(ep), fp) for ep, fp in v.items()))}
+                              for k, v in sorted(ctx.upstream_fingerprints.items())}
+
+        def episodes() -> Iterator[dict[str, Any]]:
+            """Each episode's inputs, loaded when the writer reaches it (one in memory at a time)."""
+            for e in sorted(ctx.episodes, key=lambda e: e.episode_index):
+                ex = ctx.excluded.get(e.episode_index)
+                ok = ex is None
+                yield {
+                    "info": e.summary(),  # what ingest recorded in episode.json, from the plan (no file read per episode)
+                    "split": cfg.split.split_of(e.episode_index),
+                    "views": list(cfg.views.geometry),
+                    "annotation": read_annotation(ctx.upstream_all["annotate"][e.episode_index]) if ok else None,
+                    "geometry": ctx.upstream_all["pool"][e.episode_index] / "geometry.npz" if ok else None,
+                    "motion": ctx.upstream_all["pool"][e.episode_index] / "motion.npz" if ok else None,
+                    "excluded": ex,
+                    "stage_fingerprints": {k: v.get(str(e.episode_index)) for k, v in episode_fps.items()},
+                }
+
         stats_dir = ctx.upstream["stats"]
         stats_info = json.loads((stats_dir / "stats.json").read_text())
-        stage_params = ctx.upstream_fingerprints
-        counts = {"rows": sum(e.length for e in ctx.episodes)}
-        for branch in ("geometry", "motion"):
-            counts[branch] = {s: 0 for s in SCOPES}
-            for d in episodes:
-                if d[branch] is not None:
-                    for s in SCOPES:
-                        counts[branch][s] += int(d[branch][f"valid|{s}"].sum())
+        train = sorted(int(x) for x in stats_info.get("train_episodes", []))
+        stats_info["train_episodes"] = {"count": len(train), "digest": episode_fingerprints_digest((e, "train") for e in train)}
         geo_rec = _record(ctx, "geometry")
         mot_rec = _record(ctx, "motion")
         ann_rec = _record(ctx, "annotate")
@@ -85,14 +86,13 @@ class ReleaseStage(Stage):
             "version": p.version,
             "code": code_version(),
             "libraries": library_versions(),
-            "source": {**src.identity(), "episodes": ep_meta},
+            "source": src.identity(),
             "config": resolved,
             "config_sha256": sha256_json(resolved),
-            "stage_fingerprints": stage_params,
+            "stage_fingerprints": stage_fingerprints,
             "teachers": {"geometry": geo_rec["params"]["teacher"], "motion": mot_rec["params"]["teacher"]},
             "annotator": ann_rec["params"]["annotator"],
             "mask_source": mask_rec["params"]["source"],
-            "annotations": [_provenance(d) for d in episodes],
             "targets": {
                 "geometry": {"dim": 2048, "views": list(cfg.views.geometry), "definition": "SPEC 5 / Eq. 1: mean over valid views of the coverage-weighted mean of patch features"},
                 "motion": {"dim": 256, "view": cfg.views.motion, "horizon": cfg.horizon, "clip_frames": cfg.clip_frames,
@@ -100,30 +100,14 @@ class ReleaseStage(Stage):
                 "scopes": list(SCOPES),
                 "invalid_rows": "exact zeros",
             },
-            "splits": _splits(ep_meta),
-            "counts": counts,
             "statistics": stats_info,
             "excluded_episodes": {str(k): v for k, v in sorted(ctx.excluded.items())},
         }
-        return write_release(final, ctx.fingerprint, episodes, stats_dir, manifest, p.shard_rows)
+        return write_release(final, ctx.fingerprint, episodes(), stats_dir, manifest, p.shard_rows,
+                             n_rows=sum(e.length for e in ctx.episodes), episode_stages=sorted(episode_fps))
 
 
 def _record(ctx: UnitContext, stage: str) -> dict[str, Any]:
     d = ctx.upstream_all.get(stage)
     unit = next(iter(d.values())) if d else ctx.upstream[stage]
     return json.loads((unit / "record.json").read_text())["inputs"]
-
-
-def _provenance(d: dict[str, Any]) -> dict[str, Any]:
-    a = d["annotation"]
-    if a is None:
-        return {"episode_index": d["info"]["episode_index"], "excluded": True}
-    return {"episode_index": a.episode_index, "annotator": a.annotator, "raw_response": a.raw_response, "validation": a.validation,
-            "repairs": a.repairs, "review_state": a.review_state, "starts": a.starts}
-
-
-def _splits(ep_meta: list[dict[str, Any]]) -> dict[str, list[int]]:
-    out: dict[str, list[int]] = {}
-    for e in ep_meta:
-        out.setdefault(e["split"], []).append(e["episode_index"])
-    return out

@@ -164,10 +164,11 @@ def main() -> None:
         assert rep.ok, rep.describe()
         print(f"  re-run in {time.perf_counter() - t0:.1f} s, {ss.count - n0} VLM requests")
         print(capture(["review", str(rpath), "--episode", "2"]).rstrip())
-        man = json.loads((cfg.path(cfg.output_root) / "releases" / "robosuite-demo" / "2" / "manifest.json").read_text())
-        a2 = next(a for a in man["annotations"] if a["episode_index"] == 2)
+        from focal_prep.release import ReleaseReader
+
+        a2 = ReleaseReader(cfg.path(cfg.output_root) / "releases" / "robosuite-demo" / "2").episode(2)
         print(f"  release manifest, episode 2: review_state {a2['review_state']!r}, validation {json.dumps({k: a2['validation'][k] for k in ('ok', 'flagged', 'review', 'review_note')})}, "
-              f"{len(a2['raw_response']['attempts'])} raw answers, starts {a2['starts']}")
+              f"{len(a2['raw_response']['attempts'])} raw answers, starts {a2['subtask_starts']}")
         print(capture(["review", str(rpath), "--sheets", "--episode", "2"]).rstrip().splitlines()[0])
 
 

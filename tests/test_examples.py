@@ -44,7 +44,7 @@ def test_openpi_transform_adds_standardized_targets_masks_and_subtask(demo_relea
     _, rel = demo_release
     raw = ReleaseReader(rel, raw=True)
     t = AddFocalTargets(str(rel), prompt_from_subtask=True)
-    last = raw.manifest["source"]["episodes"][0]["length"] - 1
+    last = raw.episode(0)["length"] - 1
     for ep, fr in [(0, 3), (0, last), (1, 0)]:
         out = t({"episode_index": torch.tensor(ep), "frame_index": np.int64(fr), "prompt": "task text", "state": np.zeros(8)})
         r = raw.get(ep, fr)

@@ -38,7 +38,7 @@ def test_recording_matches_the_release(demo_release, tmp_path):
     write_recording(cfg, [0], out, scope="subtask", release=rel)
     data = read_rrd(out)
     reader = ReleaseReader(rel, scopes=("subtask",), raw=True)
-    T = reader.manifest["source"]["episodes"][0]["length"]
+    T = reader.episode(0)["length"]
     ents = ["bowl", "drawer", "plate"]
     for v in ("image", "wrist_image"):
         assert sorted(frames_of(data[f"/episode_0/{v}/image"])) == list(range(T))

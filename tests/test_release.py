@@ -45,7 +45,7 @@ def rewrite_manifest(rel: Path, edit) -> None:
 
 
 def rehash(rel: Path, name: str, m: dict) -> None:
-    entry = m["rows"] if name == "rows.parquet" else m["statistics_file"] if name == "stats.npz" else next(s for s in m["shards"] if s["path"] == name)
+    entry = m["rows"] if name == "rows.parquet" else m["episodes"] if name == "episodes.parquet" else m["statistics_file"] if name == "stats.npz" else next(s for s in m["shards"] if s["path"] == name)
     entry["bytes"], entry["sha256"] = (rel / name).stat().st_size, sha256_file(rel / name)
 
 
@@ -130,6 +130,64 @@ def test_duplicated_row(rel_copy):
     assert any("1 rows are duplicated (first: episode 0 frame 7)" in x for x in f)
 
 
+def _rewrite_episodes(rel: Path, column: str, episode: int, value, rehash_it: bool) -> None:
+    import pyarrow as pa
+
+    t = pq.read_table(rel / "episodes.parquet")
+    vals = t[column].to_pylist()
+    vals[t["episode_index"].to_pylist().index(episode)] = value
+    t = t.set_column(t.schema.get_field_index(column), column, pa.array(vals, t.schema.field(column).type))
+    os.chmod(rel / "episodes.parquet", 0o644)
+    (rel / "episodes.parquet").write_bytes(parquet_bytes(t))
+    if rehash_it:
+        rewrite_manifest(rel, lambda m: rehash(rel, "episodes.parquet", m))
+
+
+def test_episodes_file_holds_the_per_episode_provenance(demo_release):
+    _, rel = demo_release
+    man = json.loads((rel / "manifest.json").read_text())
+    assert "episodes" not in man["source"] and "annotations" not in man  # the manifest does not grow with the dataset
+    reader = ReleaseReader(rel)
+    eps = reader.episodes
+    assert eps.num_rows == man["episodes"]["count"] == sum(v["episodes"] for v in man["splits"].values())
+    assert eps["episode_index"].to_pylist() == sorted(eps["episode_index"].to_pylist())
+    assert sum(eps["length"].to_pylist()) == man["counts"]["rows"]
+    e0 = reader.episode(0)
+    assert e0["annotator"]["kind"] == man["annotator"]["kind"] and e0["subtask_starts"][0] == 0 and len(e0["fingerprint"]) == 64
+    for stage, fp in man["stage_fingerprints"].items():
+        if isinstance(fp, dict):
+            assert all(len(x) == 64 for x in eps[fp["episodes_column"]].to_pylist())
+    with pytest.raises(KeyError, match="no episode 99"):
+        reader.episode(99)
+
+
+def test_tampered_episodes_file_names_the_file_and_the_episode(rel_copy):
+    _rewrite_episodes(rel_copy, "split", 1, "tampered", rehash_it=False)
+    f = failed(verify_release(rel_copy))
+    assert any(x.startswith("file episodes.parquet: ") for x in f)  # its size or SHA-256 differs from the manifest's
+    assert any(x.startswith("episodes.parquet: agrees with rows.parquet") and "episode 1: split 'tampered', rows.parquet says" in x for x in f), f
+
+
+def test_consistently_tampered_episodes_file(rel_copy):
+    """A rewritten episodes.parquet with a matching manifest entry still fails on its content."""
+    _rewrite_episodes(rel_copy, "global_from", 1, 12345, rehash_it=True)
+    f = failed(verify_release(rel_copy))
+    assert any(x.startswith("episodes.parquet: agrees with rows.parquet") and "episode 1: global_from 12345" in x for x in f), f
+    assert not any(x.startswith("file ") for x in f)
+
+
+def test_tampered_episode_fingerprint(rel_copy):
+    _rewrite_episodes(rel_copy, "fingerprint_pool", 0, "0" * 64, rehash_it=True)
+    f = failed(verify_release(rel_copy))
+    assert f == ["episodes.parquet: per-episode stage fingerprints: pool: column differs from the manifest's digest"]
+
+
+def test_older_schema_is_named(rel_copy):
+    rewrite_manifest(rel_copy, lambda m: m.update(schema_version="focal-prep/release@1"))
+    f = failed(verify_release(rel_copy))
+    assert len(f) == 1 and f[0].startswith("manifest schema version: focal-prep/release@1 is an older release layout")
+
+
 def test_tampered_statistics(rel_copy):
     with np.load(rel_copy / "stats.npz") as z:
         d = {k: z[k] for k in z.files}
@@ -195,7 +253,7 @@ def test_numpy_reader(demo_release):
     clone = pickle.loads(pickle.dumps(raw))  # picklable for grain / DataLoader workers
     assert clone._open == {} and np.array_equal(clone.get(1, 3)["motion_full"], r["motion_full"])
     # an invalid row is exact zeros raw
-    last = raw.get(0, raw.manifest["source"]["episodes"][0]["length"] - 1)
+    last = raw.get(0, raw.episode(0)["length"] - 1)
     assert not last["motion_valid_full"] and not last["motion_full"].any()
 
 

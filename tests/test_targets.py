@@ -17,7 +17,7 @@ def unit_dir(cfg, stage, ep):
 def test_valid_counts(demo_release):
     cfg_path, rel = demo_release
     man = json.loads((rel / "manifest.json").read_text())
-    lengths = [e["length"] for e in man["source"]["episodes"]]
+    lengths = ReleaseReader(rel).episodes["length"].to_pylist()
     assert man["counts"]["rows"] == sum(lengths)
     assert man["counts"]["geometry"]["full"] == sum(lengths)
     assert man["counts"]["motion"]["full"] == sum(max(0, T - 10) for T in lengths)  # last H frames invalid

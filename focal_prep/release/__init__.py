@@ -2,7 +2,9 @@
 
 Layout (docs/release-format.md)::
 
-    manifest.json                       provenance, counts, statistics index, shard list
+    manifest.json                       provenance, counts, statistics index, file list (constant size)
+    episodes.parquet                    one row per source episode: fingerprints, split, exclusion,
+                                        annotation provenance
     rows.parquet                        one row per source frame: keys, split, subtask text,
                                         entities, validity, mask masses
     stats.npz                           train-split mean/std per branch and scope (float64)

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import pyarrow.parquet as pq
 
-from .layout import BRANCH_DIMS, MANIFEST, ROWS, SCOPES, STATS
+from .layout import BRANCH_DIMS, EPISODES, MANIFEST, ROWS, SCOPES, STATS
 
 
 def _release_dir(path: str | Path) -> Path:
@@ -46,6 +46,7 @@ class ReleaseReader:
         self._n = int(self.manifest["rows"]["count"])
         self._open: dict[str, np.ndarray] = {}
         self._table = None  # rows.parquet as Arrow, loaded on first use in each process
+        self._episodes = None  # episodes.parquet likewise
 
     # ------------------------------------------------------------------ the row table, lazily
     @property
@@ -60,6 +61,27 @@ class ReleaseReader:
             self._index_order = np.argsort(keys["index"], kind="stable")
         return self._table
 
+    @property
+    def episodes(self):
+        """episodes.parquet as an Arrow table: one row per source episode (length, global
+        start, content fingerprint, split, task, exclusion, stage fingerprints, annotation
+        provenance), sorted by ``episode_index``."""
+        if self._episodes is None:
+            self._episodes = pq.read_table(self.root / EPISODES, memory_map=True)
+        return self._episodes
+
+    def episode(self, episode_index: int) -> dict[str, Any]:
+        """One episode's row of episodes.parquet as a dict (JSON fields decoded)."""
+        idx = self.episodes["episode_index"].to_numpy()
+        j = int(np.searchsorted(idx, int(episode_index)))
+        if j >= len(idx) or idx[j] != int(episode_index):
+            raise KeyError(f"release {self.root} has no episode {episode_index}")
+        row = self.episodes.slice(j, 1).to_pylist()[0]
+        for k in ("annotator", "raw_response", "validation"):
+            if row.get(k) is not None:
+                row[k] = json.loads(row[k])
+        return row
+
     def __len__(self) -> int:
         return self._n
 
@@ -72,6 +94,7 @@ class ReleaseReader:
         d = self.__dict__.copy()
         d["_open"] = {}
         d["_table"] = None
+        d["_episodes"] = None
         for k in ("_keys", "_key_code", "_index_order"):
             d.pop(k, None)
         return d

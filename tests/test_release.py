@@ -271,3 +271,21 @@ def test_torch_dataset_and_lerobot_join(demo_release, demo_src):
     for sample, target in rows:
         assert int(sample["episode_index"]) == target["episode_index"] and int(sample["frame_index"]) == target["frame_index"]
         assert sample["observation_image_shape"] == (3, 64, 64)
+
+
+def test_shard_stream_writes_what_np_save_writes(tmp_path):
+    """Shards are streamed episode by episode; the files equal np.save of each slice, sized by shard_rows."""
+    from focal_prep.atomic import npy_bytes
+    from focal_prep.release.writer import ShardStream
+
+    x = np.random.default_rng(0).standard_normal((23, 256)).astype(np.float32)
+    st = ShardStream(tmp_path, "motion", "full", n_rows=23, shard_rows=10)
+    for a, b in ((0, 4), (4, 4), (4, 17), (17, 23)):  # episodes of 4, 0, 13 and 6 rows
+        st.write(x[a:b])
+    entries = st.finish()
+    assert [(e["row_start"], e["row_stop"]) for e in entries] == [(0, 10), (10, 20), (20, 23)]
+    for e in entries:
+        assert (tmp_path / e["path"]).read_bytes() == npy_bytes(x[e["row_start"]:e["row_stop"]])
+        assert e["sha256"] == sha256_file(tmp_path / e["path"]) and e["bytes"] == (tmp_path / e["path"]).stat().st_size
+    with pytest.raises(ReleaseError, match="more target rows than the 23 planned"):
+        st.write(x[:1])

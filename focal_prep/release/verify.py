@@ -110,6 +110,8 @@ def verify_release(path: Path, config: str | Path | None = None, stats_rtol: flo
     extra = sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file() and str(p.relative_to(root)) not in listed)
     rep.add("no files the manifest does not list", not extra, f"{len(extra)} unlisted: {', '.join(extra[:5])}" if extra else "")
     # ------------------------------------------------------------ rows (numeric columns as NumPy; strings stay Arrow)
+    if not files_ok and not ((root / ROWS).exists() and (root / EPISODES).exists()):
+        return rep
     try:
         table = pq.read_table(root / ROWS, columns=[c for c in ROW_COLUMNS if c not in ("split", "task")], memory_map=True)
         text = pq.read_table(root / ROWS, columns=["split", "task"], memory_map=True)
@@ -230,7 +232,7 @@ def verify_release(path: Path, config: str | Path | None = None, stats_rtol: flo
     return rep
 
 
-CHUNK_ROWS = 2048  # target rows per step of the value checks (2048 x 2048 float64 = 32 MB)
+CHUNK_ROWS = 512  # target rows per step of the value checks (512 x 2048 float64 = 8 MB per temporary)
 ROW_COLUMNS = ["episode_index", "frame_index", "index", "split", "excluded", "task", "motion_clip_complete",
                *[f"{b}_{k}_{s}" for s in SCOPES for b, k in (("geometry", "valid"), ("motion", "valid"), ("motion", "mass"))],
                *[f"geometry_view_{k}_{s}" for s in SCOPES for k in ("valid", "mass")]]

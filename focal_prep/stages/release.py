@@ -20,7 +20,7 @@ from .common import SCOPES, read_annotation
 
 class ReleaseStage(Stage):
     name = "release"
-    version = "1"
+    version = "2"  # 2: release layout @2 (per-episode provenance in episodes.parquet)
 
     def params(self, config: RunConfig) -> dict[str, Any]:
         p = config.stages.release

@@ -10,6 +10,7 @@ against a fresh plan of that config.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -173,9 +174,7 @@ def verify_release(path: Path, config: str | Path | None = None, stats_rtol: flo
             nz = np.zeros(n, bool)
             m = Moments.empty(BRANCH_DIMS[b])
             for start, stop, path in targets[(b, s)]:
-                x = np.load(path, mmap_mode="r")
-                for a in range(0, stop - start, CHUNK_ROWS):  # bounded chunks of one shard
-                    chunk = np.asarray(x[a : a + CHUNK_ROWS])
+                for a, chunk in _shard_chunks(path, BRANCH_DIMS[b]):  # bounded chunks of one shard
                     r0 = start + a
                     r1 = r0 + len(chunk)
                     finite[r0:r1] = np.isfinite(chunk).all(axis=1)
@@ -183,7 +182,6 @@ def verify_release(path: Path, config: str | Path | None = None, stats_rtol: flo
                     sel = in_train[r0:r1] & valid[r0:r1]
                     if sel.any():
                         m = m.merge(Moments.of(chunk[sel]))
-                del x
             moments[(b, s)] = m
             rep.add(f"{b}/{s}: finite", finite.all(), _rows_detail(cols, ~finite))
             rep.add(f"{b}/{s}: invalid rows are exact zeros", not np.any(nz & ~valid), _rows_detail(cols, nz & ~valid))
@@ -238,6 +236,20 @@ ROW_COLUMNS = ["episode_index", "frame_index", "index", "split", "excluded", "ta
                *[f"geometry_view_{k}_{s}" for s in SCOPES for k in ("valid", "mass")]]
 
 
+def _shard_chunks(path: Path, dim: int):
+    """(row offset, rows) of a shard, CHUNK_ROWS at a time, by plain reads: a memory map would
+    keep every page it touched resident, i.e. the whole shard."""
+    with open(path, "rb") as f:
+        version = np.lib.format.read_magic(f)
+        read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+        shape, _, dtype = read_header(f)
+        a = 0
+        while a < shape[0]:
+            chunk = np.fromfile(f, dtype=dtype, count=min(CHUNK_ROWS, shape[0] - a) * dim).reshape(-1, dim)
+            yield a, chunk
+            a += len(chunk)
+
+
 def _per_row(keys: np.ndarray, values: np.ndarray, ep_col: np.ndarray, missing: int = -1) -> np.ndarray:
     """values[k] for each row's episode (keys sorted); ``missing`` where the episode is unknown."""
     if not len(ep_col):
@@ -265,7 +277,7 @@ def _check_episodes(rep: VerifyReport, root: Path, man: dict[str, Any], cols: di
     missing = [c for c in need if c not in pf.schema_arrow.names]
     if not rep.add(f"{EPISODES}: columns", not missing, f"missing {missing}" if missing else ""):
         return None
-    digests = {k: __import__("hashlib").sha256() for k in per_ep}
+    digests = {k: hashlib.sha256() for k in per_ep}
     out: dict[str, list[np.ndarray]] = {k: [] for k in ("episode_index", "length", "global_from", "excluded", "train")}
     problems: list[str] = []
     splits: dict[str, dict[str, int]] = {}

@@ -407,6 +407,7 @@ def test_inprocess_transformers_backend(tiny_vlm, demo, tmp_path):
     from focal_prep.hashing import checkpoint_sha256
 
     p = VLMAnnotatorParams(backend="transformers", model=str(tiny_vlm), views=["image"], tile_size=64, max_frames=6, sampling={"max_tokens": 16}, device="cpu")
+    before = dict(BUILDS)  # builds by earlier tests in this process are not this test's
     ann = VLMAnnotator(p, cache_root=tmp_path / "cache")
     ident = ann.identity()
     assert ident["backend"] == "transformers" and ident["checkpoint_sha256"] == checkpoint_sha256(tiny_vlm)
@@ -415,5 +416,5 @@ def test_inprocess_transformers_backend(tiny_vlm, demo, tmp_path):
     assert made == len(r1.raw_response["attempts"]) in (1, 2) and (r1.validation["ok"] or r1.validation["flagged"])
     assert all(isinstance(a["text"], str) for a in r1.raw_response["attempts"])
     r1b = annotate(VLMAnnotator(p, cache_root=tmp_path / "cache"), demo, 1)  # a new annotator: same model, cached answers
-    key = next(k for k in BUILDS if BUILDS[k])
-    assert r1b.to_json() == r1.to_json() and all(v == 1 for v in BUILDS.values()) and key
+    new = {k: v - before.get(k, 0) for k, v in BUILDS.items() if v != before.get(k, 0)}
+    assert r1b.to_json() == r1.to_json() and new and all(v == 1 for v in new.values()), new  # each component built once

@@ -21,7 +21,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Iterator
 
 from .. import __version__
 from ..atomic import commit_dir, make_tmp_dir, write_json_atomic
@@ -204,24 +204,6 @@ class Executor:
         pass
 
     def abort(self) -> None:
-        self.finish()
-
-    def map(self, tasks: list[UnitTask], on_result: Callable[[UnitResult], None]) -> None:
-        """Run a fixed list of units (benchmarks, tests): the streaming calls in a loop."""
-        queue = deque(tasks)
-        counts: dict[str, int] = {}
-        for t in tasks:
-            counts[t.spec.name] = counts.get(t.spec.name, 0) + 1
-        self.start(list({t.spec.name: t.spec for t in tasks}.values()), counts)
-        try:
-            while queue or self.busy():
-                while queue and self.free_slots(queue[0].spec) > 0:
-                    self.submit(queue.popleft())
-                for r in self.poll(1.0):
-                    on_result(r)
-        except BaseException:
-            self.abort()
-            raise
         self.finish()
 
 

@@ -327,7 +327,7 @@ class RayExecutor(Executor):
         self._lanes[spec.name] = lane
         return lane
 
-    def _committed(self) -> dict[str, float]:
+    def _held_by_actors(self) -> dict[str, float]:
         """What the live actors of every lane hold."""
         out: dict[str, float] = defaultdict(float)
         for lane in self._lanes.values():
@@ -368,7 +368,7 @@ class RayExecutor(Executor):
         if not lane.use_actors or lane.spec.name not in self._active:
             return
         while len(lane.pool) < self._target(lane):
-            committed, reserve = self._committed(), self._reserve(lane.spec.name)
+            committed, reserve = self._held_by_actors(), self._reserve(lane.spec.name)
             if any(committed[k] + reserve[k] + v > self._cluster_res.get(k, 0.0) + 1e-9 for k, v in lane.demand.items()):
                 return
             lane.pool.append(lane.run.remote(lane.demand["CPU"]))

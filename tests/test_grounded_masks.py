@@ -171,15 +171,19 @@ def test_grounded_sam2_real_path_shapes_storage_and_qa(tiny_models, tmp_path):
     assert sum(models.BUILDS.values()) == n_builds
 
 
-def test_cuda_out_of_memory_becomes_a_named_error():
+def test_cuda_out_of_memory_becomes_a_named_transient_error():
+    """Out of memory says nothing about the episode: transient (retried), never a DataError,
+    which on_bad_episode: exclude would cache as the episode's exclusion (issue 24)."""
     torch = pytest.importorskip("torch")
+    from focal_prep.errors import TransientError, failure_kind
     from focal_prep.masks.grounded_sam2 import oom_guard
 
     def boom():
         raise torch.OutOfMemoryError("CUDA out of memory. Tried to allocate 2.00 GiB")
 
-    with pytest.raises(DataError, match=r"episode 3.*'wrist_image'.*out of memory"):
+    with pytest.raises(TransientError, match=r"episode 3.*'wrist_image'.*out of memory") as e:
         oom_guard(boom, episode=3, view="wrist_image", hint="window of 16 frames")
+    assert failure_kind(e.value) == "transient" and not isinstance(e.value, DataError)
 
 
 def test_sam3_real_path_windows_one_object_per_entity(tmp_path):

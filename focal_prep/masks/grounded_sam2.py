@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import ConfigError, DataError
+from ..errors import ConfigError, DataError, TransientError
 from ..hashing import checkpoint_sha256
 from ..sources import DatasetSource, EpisodeInfo
 from .storage import EpisodeMasks
@@ -63,7 +63,8 @@ def phrases_for(entities: list[str], task: Any = None, phrases: dict[str, str] |
 
 
 def oom_guard(fn, *, episode: int, view: str, hint: str):
-    """Run ``fn``; a CUDA out-of-memory becomes a DataError naming the episode and view."""
+    """Run ``fn``; a CUDA out-of-memory becomes a TransientError naming the episode and view
+    (retried, never cached as the episode's exclusion: the episode is not at fault)."""
     import torch
 
     try:
@@ -71,7 +72,7 @@ def oom_guard(fn, *, episode: int, view: str, hint: str):
     except torch.OutOfMemoryError:
         if torch.cuda.is_available():
             torch.cuda.empty_cache()
-        raise DataError(f"CUDA out of memory while segmenting ({hint})", episode=episode, field=view) from None
+        raise TransientError(f"episode {episode}, view {view!r}: CUDA out of memory while segmenting ({hint})") from None
 
 
 class GroundedSam2Source:

@@ -13,11 +13,12 @@ from __future__ import annotations
 
 from typing import Any, Callable, Sequence
 
-from ..errors import DataError, FocalPrepError
+from ..errors import DataError, TransientError
 
 
-class TeacherOutOfMemoryError(FocalPrepError):
-    """The teacher does not fit on the device even with one item per forward pass."""
+class TeacherOutOfMemoryError(TransientError):
+    """The teacher does not fit on the device even with one item per forward pass (transient:
+    the GPU may be shared, or a later attempt may land on a larger one; never an exclusion)."""
 
 
 def resolve_dtype(requested: str, device: str, capability: tuple[int, int] | None = None) -> str:

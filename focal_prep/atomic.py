@@ -116,41 +116,57 @@ def npy_bytes(array: np.ndarray) -> bytes:
 def load_npz(path: str | Path) -> dict[str, np.ndarray]:
     """All arrays of an .npz; a damaged or truncated archive is a DataError naming the file."""
     import zipfile
+    import zlib
 
     try:
         with np.load(path, allow_pickle=False) as z:
             return {k: z[k] for k in z.files}
     except FileNotFoundError:
         raise
-    except (zipfile.BadZipFile, EOFError, ValueError, OSError) as e:
+    except (zipfile.BadZipFile, zlib.error, EOFError, ValueError, OSError) as e:  # zlib: garbage inside a valid zip
         from .errors import DataError
 
         raise DataError(f"damaged array archive: {type(e).__name__}: {e}", file=str(path)) from None
 
 
-def commit_dir(tmp_dir: Path, final_dir: Path) -> None:
-    """Move a fully written temporary directory into place in one rename.
+def commit_dir(tmp_dir: Path, final_dir: Path, replace: bool = False, owner: str | None = None) -> bool:
+    """Move a fully written temporary directory into place in one rename; True if it landed.
 
-    If ``final_dir`` exists (a forced recompute), it is moved aside first and removed after
-    the new one is in place; a crash in between leaves no final directory, so the unit simply
-    runs again.
+    If ``final_dir`` exists, another writer committed it first: a unit's folder is named by
+    its fingerprint, so its content is the same, and the new copy is dropped (never moved
+    over a folder someone may be reading). ``replace`` (a forced recompute) moves the old
+    one aside first and removes it after the new one is in place; a crash in between leaves
+    no final directory, so the unit simply runs again.
     """
     final_dir.parent.mkdir(parents=True, exist_ok=True)
     trash = None
     if final_dir.exists():
-        trash = final_dir.with_name(f".trash-{final_dir.name}-{os.getpid()}")
+        if not replace:
+            shutil.rmtree(tmp_dir, ignore_errors=True)
+            return False
+        tag = f"-r{owner}" if owner else ""
+        trash = final_dir.with_name(f".trash-{final_dir.name}{tag}-p{os.getpid()}-")
         os.replace(final_dir, trash)
-    os.replace(tmp_dir, final_dir)
+    try:
+        os.rename(tmp_dir, final_dir)
+    except OSError:
+        if trash is not None or not final_dir.exists():
+            raise
+        shutil.rmtree(tmp_dir, ignore_errors=True)  # committed by another writer meanwhile
+        return False
     fsync_dir(final_dir.parent)
     if trash is not None:
         shutil.rmtree(trash, ignore_errors=True)
+    return True
 
 
-def make_tmp_dir(parent: Path, name: str) -> Path:
-    """A private temporary folder beside its final place, named after this process (``-p<pid>-``)
-    so that a later run removes it only once this process is gone."""
+def make_tmp_dir(parent: Path, name: str, owner: str | None = None) -> Path:
+    """A private temporary folder beside its final place, named after its owner (the run's
+    lease id, ``-r<run_id>-``) and this process (``-p<pid>-``), so that a later run removes
+    it only once its run is gone (``engine.store.UnitStore.temporary_dead``)."""
     parent.mkdir(parents=True, exist_ok=True)
-    d = Path(tempfile.mkdtemp(prefix=f".tmp-{name}-p{os.getpid()}-", dir=parent))
+    tag = f"-r{owner}" if owner else ""
+    d = Path(tempfile.mkdtemp(prefix=f".tmp-{name}{tag}-p{os.getpid()}-", dir=parent))
     os.chmod(d, DIR_MODE)
     return d
 

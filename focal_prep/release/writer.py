@@ -12,7 +12,7 @@ import json
 import os
 import shutil
 from pathlib import Path
-from typing import Any, BinaryIO, Iterable
+from typing import Any, BinaryIO, Callable, Iterable
 
 import numpy as np
 import pyarrow as pa
@@ -221,7 +221,8 @@ def _file_entry(tmp: Path, name: str, **extra: Any) -> dict[str, Any]:
 
 
 def write_release(final_dir: Path, fingerprint: str, episodes: Iterable[dict[str, Any]], stats_dir: Path, manifest: dict[str, Any],
-                  shard_rows: int, n_rows: int | None = None, episode_stages: list[str] | None = None) -> dict[str, Any]:
+                  shard_rows: int, n_rows: int | None = None, episode_stages: list[str] | None = None,
+                  owner: str | None = None, leftover: Callable[[str], bool] | None = None) -> dict[str, Any]:
     """Write the release atomically, in one pass over ``episodes`` (an iterable, read once:
     it may load each episode on demand). An existing release is never overwritten: the same
     fingerprint is a no-op, a different one is an error.
@@ -230,7 +231,9 @@ def write_release(final_dir: Path, fingerprint: str, episodes: Iterable[dict[str
     ``views``, ``annotation`` (None if excluded), ``geometry``/``motion`` (paths of the pool
     archives, None if excluded), ``excluded`` (reason or None), ``stage_fingerprints``
     (per-episode stage -> fingerprint). ``n_rows``: the total frame count (needed up front to
-    size the shards); ``manifest`` gets ``counts``, ``splits`` and the file list here."""
+    size the shards); ``manifest`` gets ``counts``, ``splits`` and the file list here.
+    ``owner`` names the temporary folder after the writing run's lease; ``leftover(name)`` says
+    whether an earlier temporary folder's writer is gone (it is then removed)."""
     def existing_or_error() -> dict[str, Any]:
         existing = final_dir / MANIFEST
         old = json.loads(existing.read_text()).get("release_fingerprint") if existing.exists() else None
@@ -245,10 +248,11 @@ def write_release(final_dir: Path, fingerprint: str, episodes: Iterable[dict[str
         n_rows = sum(e["info"]["length"] for e in episodes)
     episode_stages = sorted(episode_stages or [])
     final_dir.parent.mkdir(parents=True, exist_ok=True)
+    gone = leftover or (lambda name: not tmp_owner_alive(name))
     for d in final_dir.parent.glob(f".tmp-{final_dir.name}-*"):  # a killed release write's leftovers
-        if not tmp_owner_alive(d.name):
+        if gone(d.name):
             shutil.rmtree(d, ignore_errors=True)
-    tmp = make_tmp_dir(final_dir.parent, final_dir.name)
+    tmp = make_tmp_dir(final_dir.parent, final_dir.name, owner=owner)
     try:
         from ..atomic import load_npz
 

@@ -15,7 +15,8 @@ from ..hashing import sha256_json
 from ..provenance import code_version, library_versions
 from ..release.layout import episode_fingerprints_digest, fingerprint_column
 from ..release.writer import write_release
-from .common import SCOPES, read_annotation
+from .annotation_files import read_annotation
+from .common import SCOPES
 
 
 class ReleaseStage(Stage):
@@ -103,8 +104,11 @@ class ReleaseStage(Stage):
             "statistics": stats_info,
             "excluded_episodes": {str(k): v for k, v in sorted(ctx.excluded.items())},
         }
+        from ..engine.store import UnitStore
+
         return write_release(final, ctx.fingerprint, episodes(), stats_dir, manifest, p.shard_rows,
-                             n_rows=sum(e.length for e in ctx.episodes), episode_stages=sorted(episode_fps))
+                             n_rows=sum(e.length for e in ctx.episodes), episode_stages=sorted(episode_fps),
+                             owner=ctx.run_id or None, leftover=UnitStore(cfg.path(cfg.output_root)).temporary_dead)
 
 
 def _record(ctx: UnitContext, stage: str) -> dict[str, Any]:

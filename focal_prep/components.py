@@ -16,7 +16,7 @@ from __future__ import annotations
 import importlib
 import importlib.util
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Annotated, Any, Callable, ClassVar, Union
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
@@ -24,6 +24,20 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
 from .errors import ConfigError
 
 log = logging.getLogger("focal_prep")
+
+
+class ResourceOverride(BaseModel):
+    """``resources:`` on a component: what one of its units asks of a machine, overriding the
+    backend's defaults field by field. How, not what: never part of a fingerprint."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    cpus: float | None = Field(None, gt=0)
+    gpus: float | None = Field(None, ge=0, description="GPUs per unit (a fraction shares one GPU between units)")
+    memory_gb: float | None = Field(None, gt=0)
+    concurrency: int | None = Field(None, ge=1, description="units one worker runs at once (threads; for I/O-bound backends such as a VLM server client)")
+
+    def values(self) -> dict[str, Any]:
+        return {k: v for k, v in self.model_dump().items() if v is not None}
 
 
 class ComponentParams(BaseModel):
@@ -34,6 +48,13 @@ class ComponentParams(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     discriminator: ClassVar[str] = "kind"
+
+    resources: ResourceOverride | None = Field(None, description="what one unit asks of a machine (cpus, gpus, memory_gb, concurrency); defaults per backend")
+
+    def unit_concurrency(self) -> int:
+        """How many of this backend's units one worker may run at once (threads). 1: CPU- or
+        GPU-bound backends; an I/O-bound client (a model server's) says more."""
+        return 1
 
     @classmethod
     def _common_base(cls) -> type["ComponentParams"]:
@@ -46,23 +67,43 @@ class ComponentParams(BaseModel):
         """This backend's own fields as JSON (without the discriminator and the kind's shared
         fields): what a backend's identity records, the same in flat and legacy configs."""
         base = type(self)._common_base()
-        shared = {type(self).discriminator, *(base.model_fields if base is not type(self) else ())}
+        shared = {type(self).discriminator, "resources", *(base.model_fields if base is not type(self) else ())}
         return self.model_dump(mode="json", exclude=shared)
 
 
 @dataclass(frozen=True)
 class Backend:
-    """One registry line."""
+    """One registry line: what a backend is, what it needs installed, what its results depend
+    on (its code and libraries: they enter the fingerprints of the stage that runs it, and no
+    other backend's do) and what one of its units asks of a machine."""
 
     params: type[ComponentParams]  # its config class
     impl: str  # "module:Class" of the implementation, imported on first use
     extra: str | None = None  # the focal-prep extra that installs what it imports
     needs: tuple[str, ...] | Callable[[Any], tuple[str, ...]] = ()  # import names (or params -> names)
     hint: str = ""  # said after the install command (e.g. a package that is on no index)
+    # distributions whose versions change this backend's numbers (or params -> names)
+    libraries: tuple[str, ...] | Callable[[Any], tuple[str, ...]] = ()
+    # more focal_prep modules whose code its results depend on, beyond ``impl``'s module and what
+    # that imports (found by reading imports): modules it loads by name
+    modules: tuple[str, ...] = ()
+    # what one unit asks of a machine: Resources fields (or params -> fields); the user's
+    # ``resources:`` on the component overrides them field by field
+    resources: dict[str, Any] | Callable[[Any], dict[str, Any]] = field(default_factory=dict)
+    decodes: bool = False  # reads the dataset's frames: the decoder's libraries count too
 
     @property
     def module(self) -> str:
         return self.impl.partition(":")[0]
+
+    def code_modules(self) -> list[str]:
+        return [self.module, *self.modules]
+
+    def library_names(self, params: Any) -> tuple[str, ...]:
+        return tuple(self.libraries(params) if callable(self.libraries) else self.libraries)
+
+    def default_resources(self, params: Any) -> dict[str, Any]:
+        return dict(self.resources(params) if callable(self.resources) else self.resources)
 
     def load(self) -> type:
         mod, _, cls = self.impl.partition(":")

@@ -187,10 +187,23 @@ class VLMAnnotatorParams(AnnotateCommon):
 
 VLM_BACKEND_MODULES = {"openai": ("openai",), "transformers": ("transformers",)}
 
+def _on_gpu(p: Any) -> float:
+    """A model-backed backend's default GPU request: one, unless its `device` is cpu."""
+    return 0 if getattr(p, "device", "auto") == "cpu" else 1
+
+
+def _vlm_resources(p: "VLMAnnotatorParams") -> dict[str, Any]:
+    if p.backend == "transformers":  # the model runs in the worker
+        return {"gpus": _on_gpu(p), "memory_gb": 16}
+    return {"gpus": 0, "memory_gb": 1}  # a client of a model server: I/O-bound (unit_concurrency)
+
+
 ANNOTATORS = Registry("annotator", "annotator", {
     "manual": Backend(ManualAnnotatorParams, "focal_prep.annotators.manual:ManualAnnotator"),
     "gripper-events": Backend(GripperEventsAnnotatorParams, "focal_prep.annotators.gripper_events:GripperEventsAnnotator"),
-    "vlm": Backend(VLMAnnotatorParams, "focal_prep.annotators.vlm:VLMAnnotator", extra="vlm", needs=lambda p: VLM_BACKEND_MODULES[p.backend]),
+    "vlm": Backend(VLMAnnotatorParams, "focal_prep.annotators.vlm:VLMAnnotator", extra="vlm", needs=lambda p: VLM_BACKEND_MODULES[p.backend],
+                   libraries=lambda p: ("pillow", "cv2") + (("transformers", "torch") if p.backend == "transformers" else ()),
+                   resources=_vlm_resources, decodes=True),
 }, default="manual", legacy_blocks={"manual": "manual", "gripper_events": "gripper-events", "vlm": "vlm"})
 AnnotateParams = ANNOTATORS.field_type()
 
@@ -272,9 +285,12 @@ class Sam3Params(MasksCommon):
 MASK_SOURCES = Registry("mask source", "source", {
     "none": Backend(NoMaskParams, "focal_prep.masks.none:NoMaskSource"),
     "sim": Backend(SimMaskParams, "focal_prep.masks.sim:SimSidecarSource"),
-    "replay": Backend(ReplayMaskParams, "focal_prep.masks.replay:ReplaySource", extra="replay", needs=("mujoco", "h5py")),
-    "grounded-sam2": Backend(GroundedSam2Params, "focal_prep.masks.grounded_sam2:GroundedSam2Source", extra="segment", needs=("transformers", "scipy")),
-    "sam3": Backend(Sam3Params, "focal_prep.masks.sam3:Sam3Source", extra="segment", needs=("transformers",)),
+    "replay": Backend(ReplayMaskParams, "focal_prep.masks.replay:ReplaySource", extra="replay", needs=("mujoco", "h5py"),
+                      libraries=("mujoco", "h5py"), resources={"memory_gb": 4}, decodes=True),  # decodes: the alignment check
+    "grounded-sam2": Backend(GroundedSam2Params, "focal_prep.masks.grounded_sam2:GroundedSam2Source", extra="segment", needs=("transformers", "scipy"),
+                             libraries=("transformers", "torch", "scipy"), resources=lambda p: {"gpus": _on_gpu(p), "memory_gb": 8}, decodes=True),
+    "sam3": Backend(Sam3Params, "focal_prep.masks.sam3:Sam3Source", extra="segment", needs=("transformers",),
+                    libraries=("transformers", "torch", "scipy"), resources=lambda p: {"gpus": _on_gpu(p), "memory_gb": 8}, decodes=True),
 }, default="sim", legacy_blocks={"sim": "sim", "replay": "replay", "grounded_sam2": "grounded-sam2", "sam3": "sam3"})
 MasksParams = MASK_SOURCES.field_type()
 
@@ -317,8 +333,10 @@ VGGT_HINT = ("`vggt` itself is on no package index: install it from its git sour
              "`pip install git+https://github.com/facebookresearch/vggt` (or `pip install -e <your vggt checkout>`); see README 'Real teachers'")
 
 GEOMETRY_TEACHERS = Registry("geometry teacher", "kind", {
-    "patch-stats-reference": Backend(PatchStatsTeacherParams, "focal_prep.teachers.reference:PatchStatsGeometryTeacher"),
-    "vggt": Backend(VGGTTeacherParams, "focal_prep.teachers.vggt:VGGTGeometryTeacher", extra="vggt", needs=("vggt", "einops", "safetensors"), hint=VGGT_HINT),
+    "patch-stats-reference": Backend(PatchStatsTeacherParams, "focal_prep.teachers.reference:PatchStatsGeometryTeacher",
+                                     libraries=("pillow", "cv2")),
+    "vggt": Backend(VGGTTeacherParams, "focal_prep.teachers.vggt:VGGTGeometryTeacher", extra="vggt", needs=("vggt", "einops", "safetensors"), hint=VGGT_HINT,
+                    libraries=("torch", "pillow", "cv2"), resources=lambda p: {"gpus": _on_gpu(p), "cpus": 2, "memory_gb": 8}),
 }, default="patch-stats-reference")
 GeometryTeacherParams = GEOMETRY_TEACHERS.field_type()
 
@@ -355,8 +373,10 @@ class Track4WorldTeacherParams(MotionTeacherCommon):
 
 
 MOTION_TEACHERS = Registry("motion teacher", "kind", {
-    "dis-flow-reference": Backend(DISFlowTeacherParams, "focal_prep.teachers.reference:DISFlowMotionTeacher"),
-    "track4world": Backend(Track4WorldTeacherParams, "focal_prep.teachers.track4world:Track4WorldMotionTeacher"),
+    "dis-flow-reference": Backend(DISFlowTeacherParams, "focal_prep.teachers.reference:DISFlowMotionTeacher",
+                                  libraries=("cv2", "pillow"), resources={"cpus": 2}),
+    "track4world": Backend(Track4WorldTeacherParams, "focal_prep.teachers.track4world:Track4WorldMotionTeacher",
+                           libraries=("torch", "cv2"), resources=lambda p: {"gpus": _on_gpu(p), "cpus": 2, "memory_gb": 16}),
 }, default="dis-flow-reference")
 MotionTeacherParams = MOTION_TEACHERS.field_type()
 
@@ -412,7 +432,8 @@ class ExecutorConfig(Strict):
         description="ray: 'auto' (the cluster this machine joined with `ray start`), 'ray://host:port' (Ray Client), 'host:port' (GCS), 'local' (start a one-machine Ray)",
     )
     pool_size: int | None = Field(None, ge=1, description="ray: actors per model-backed stage (default: as many as the cluster's resources hold)")
-    max_retries: int = Field(2, ge=0, description="ray: extra attempts for a unit whose worker died or that raised an unexpected error")
+    max_retries: int = Field(2, ge=0, description="extra attempts for a unit that failed for a transient reason (out of memory, a model server that did not answer, a dead worker), with exponential backoff")
+    lease_ttl_s: float = Field(300.0, gt=0, description="how long another host waits before it takes over this run's claims once its heartbeat stops (a crashed head node)")
 
 
 class RunConfig(FileConfig):
@@ -430,6 +451,13 @@ class RunConfig(FileConfig):
     stages: StagesConfig = StagesConfig()
     cost: CostParams = Field(CostParams(), exclude=True, description="focal-prep plan's per-unit times (not provenance)")
     executor: ExecutorConfig = Field(ExecutorConfig(), exclude=True)  # how, not what: kept out of resolved() and fingerprints
+
+    @model_validator(mode="after")
+    def _clip_within_horizon(self) -> "RunConfig":
+        if self.clip_frames > self.horizon:
+            raise ValueError(f"clip_frames ({self.clip_frames}) is more than horizon ({self.horizon}): the clip's frames t + round(k*H/K) "
+                             f"would repeat frames; use clip_frames <= horizon")
+        return self
 
     def resolved(self) -> dict[str, Any]:
         """The fully resolved configuration as plain JSON (what a release records)."""

@@ -23,7 +23,8 @@ import numpy as np
 from .config import RunConfig, load_run_config
 from .errors import ConfigError, FocalPrepError
 from .math.coverage import GridMap, patch_coverage
-from .stages.common import SCOPES, read_annotation, read_masks, relevance_masks
+from .stages.annotation_files import read_annotation, relevance_masks
+from .stages.common import SCOPES, read_masks
 from .teachers import geometry_grid_map, motion_grid_map
 
 RELEVANCE_CLASS = 255

@@ -19,7 +19,7 @@ from .base import AnnotationRecord
 def load_annotations(cfg: RunConfig) -> dict[int, tuple[AnnotationRecord, bool]]:
     """episode -> (its annotation record, stale?) from the unit store."""
     from ..engine import build_plan
-    from ..stages.common import ANNOTATION_FILE, read_annotation
+    from ..stages.annotation_files import ANNOTATION_FILE, read_annotation
 
     plan = build_plan(cfg, until="annotate")
     assert plan.store is not None

@@ -26,10 +26,26 @@ if TYPE_CHECKING:
 
 
 class Resources(BaseModel):
+    """What one unit asks of a machine. ``concurrency``: how many units of the stage one
+    worker process may run at once, in threads (I/O-bound backends: a model server's client)."""
+
     model_config = ConfigDict(extra="forbid", frozen=True)
     cpus: float = 1
     gpus: float = 0
     memory_gb: float = 2
+    concurrency: int = Field(1, ge=1)
+
+
+def component_resources(base: Resources, backend: Any, params: Any) -> Resources:
+    """A component stage's unit resources: the stage's declared ones, then the backend's
+    defaults (its registry line), then the component's ``unit_concurrency()``, then the user's
+    ``resources:`` on the component, field by field."""
+    vals = base.model_dump()
+    vals.update(backend.default_resources(params))
+    vals["concurrency"] = params.unit_concurrency()
+    if getattr(params, "resources", None) is not None:
+        vals.update(params.resources.values())
+    return Resources(**vals)
 
 
 class StageSpec(BaseModel):
@@ -41,7 +57,7 @@ class StageSpec(BaseModel):
     needs: list[str] = Field(default_factory=list)
     unit: Literal["episode", "dataset"] = "episode"
     resources: Resources = Resources()
-    libraries: list[str] = Field(default_factory=list, description="distributions whose versions change this stage's numbers")
+    libraries: list[str] = Field(default_factory=list, description="distributions whose versions change this stage's own numbers (its backends declare theirs)")
     description: str = ""
 
     def load_class(self) -> type["Stage"]:
@@ -110,6 +126,7 @@ class UnitContext:
     params: dict[str, Any]
     episode: "EpisodeInfo | None" = None
     episodes: list["EpisodeInfo"] = field(default_factory=list)  # all planned episodes (see `excluded`)
+    run_id: str = ""  # the run's lease id: temporaries this unit writes are named after it
     upstream: dict[str, Path] = field(default_factory=dict)  # episode unit: stage -> dir
     upstream_all: dict[str, dict[int, Path]] = field(default_factory=dict)  # dataset unit: stage -> ep -> dir
     upstream_fingerprints: dict[str, Any] = field(default_factory=dict)
@@ -133,6 +150,11 @@ class Stage:
 
     name: ClassVar[str]
     version: ClassVar[str] = "1"
+    # the files this stage reads from each upstream stage's output: its fingerprint keys on
+    # their content (their SHA-256, recorded when that unit was committed), so an upstream
+    # unit that runs again and writes the same bytes leaves this stage cached. A stage not
+    # listed here: every file of its output, its record's parameters, summary and fingerprint.
+    reads: ClassVar[dict[str, tuple[str, ...]]] = {}
 
     def params(self, config: "RunConfig") -> dict[str, Any]:
         """The resolved parameters this stage's output depends on (JSON-able, path-free:
@@ -147,6 +169,15 @@ class Stage:
         """The modules whose source this stage's results depend on (their focal_prep imports are
         followed); backends loaded by name (teachers, mask sources) add their module."""
         return [type(self).__module__]
+
+    def libraries(self, config: "RunConfig", spec: "StageSpec") -> list[str]:
+        """Distributions whose versions change this stage's numbers: the stage's own
+        (``libraries:`` in its YAML) and those of the backend it is configured with."""
+        return list(spec.libraries)
+
+    def resources(self, config: "RunConfig", spec: "StageSpec") -> Resources:
+        """What one unit asks of a machine: the stage's YAML, or its configured backend's."""
+        return spec.resources
 
     def unit_inputs(self, config: "RunConfig", episode: "EpisodeInfo") -> dict[str, Any]:
         """Extra per-episode inputs to fingerprint (e.g. the hash of a sidecar file)."""

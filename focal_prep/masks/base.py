@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 from ..config import MASK_SOURCES
-from ..sources import DatasetSource, EpisodeInfo
 from .storage import EpisodeMasks
+
+if TYPE_CHECKING:
+    from ..sources import DatasetSource, EpisodeInfo
 
 
 class MaskSource(Protocol):

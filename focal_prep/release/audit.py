@@ -11,9 +11,12 @@ a row re-runs nothing) the audit
    pools the fresh dense features directly over each scope's union mask (teacher tolerance).
 
 Differences are relative to the larger magnitude: ``max|a - b| / max|b|``. The teacher
-tolerance follows the teacher's declared ``compute_dtype``: float32 1e-5, float16 5e-3,
-bfloat16 2e-2 (8 mantissa bits: a value rounds by up to 2^-9 = 2e-3, and a re-run on another
-GPU or batch size may reorder its reductions); ``--rtol`` overrides it.
+tolerance follows the precision the release's teacher ran at (its identity's
+``resolved_precision``, recorded in the manifest): fp32 1e-5, fp16 5e-3, bf16 2e-2 (8 mantissa
+bits: a value rounds by up to 2^-9 = 2e-3, and a re-run on another GPU or batch size may
+reorder its reductions); ``--rtol`` overrides it. A rejected annotation, or a flagged one no
+reviewer accepted, has no subtask or task target: the fresh pooling of those scopes is empty
+too, as in the pool stage.
 """
 
 from __future__ import annotations
@@ -29,13 +32,24 @@ from ..math.atoms import frame_atom_coverage, select_atoms, sum_atoms
 from ..math.coverage import patch_coverage
 from ..math.pooling import geometry_target, geometry_target_from_sums, motion_target, motion_target_from_sums
 from ..math.schedule import clip_complete, clip_frames
-from ..stages.common import SCOPES, read_annotation, read_atoms, read_masks, relevance_masks
-from ..stages.pool import scope_bits
+from ..stages.annotation_files import read_annotation, relevance_masks
+from ..stages.common import SCOPES, read_atoms, read_masks
+from ..stages.pool import annotation_usable, scope_bits
 from ..teachers import make_geometry_teacher, make_motion_teacher, teacher_features
 from ..teachers.base import with_resolved_paths
 from .reader import ReleaseReader
 
-TEACHER_RTOL = {"float32": 1e-5, "float16": 5e-3, "bfloat16": 2e-2}
+TEACHER_RTOL = {"float32": 1e-5, "float16": 5e-3, "bfloat16": 2e-2, "fp32": 1e-5, "fp16": 5e-3, "bf16": 2e-2}
+
+
+def teacher_rtol(release_identity: dict[str, Any] | None, teacher: Any) -> float:
+    """The teacher tolerance for a release: the precision its teacher ran at (the manifest's
+    identity), else what the teacher declares, else bf16's (the loosest)."""
+    for ident in (release_identity or {}, teacher.identity()):
+        dt = (ident.get("resolved_precision") or {}).get("dtype") or ident.get("compute_dtype")
+        if dt in TEACHER_RTOL:
+            return TEACHER_RTOL[dt]
+    return TEACHER_RTOL["bf16"]
 CACHE_RTOL = 1e-6
 COVERAGE_ATOL = 1e-9
 
@@ -60,6 +74,9 @@ def audit_release(release: Path, config: Path, rows: int | None = None, rtol: fl
     cfg = load_run_config(config)
     plan = build_plan(cfg, until="pool")
     reader = ReleaseReader(release, scopes=SCOPES, raw=True)
+    import json
+
+    recorded = json.loads((Path(release) / "manifest.json").read_text()).get("teachers", {})
     src = source_for(cfg)
     eps = {e.episode_index: e for e in plan.episodes}
     results: list[dict[str, Any]] = []
@@ -70,7 +87,7 @@ def audit_release(release: Path, config: Path, rows: int | None = None, rtol: fl
             continue
         tp = with_resolved_paths(params.teacher, cfg)
         teacher = make_geometry_teacher(tp) if branch == "geometry" else make_motion_teacher(tp)
-        tol = rtol if rtol is not None else TEACHER_RTOL.get(teacher.identity().get("compute_dtype", "float32"), 2e-2)
+        tol = rtol if rtol is not None else teacher_rtol(recorded.get(branch), teacher)
         for ep_i, t in todo:
             res: dict[str, Any] = {"branch": branch, "episode": ep_i, "frame": t, "teacher_rtol": tol}
             try:
@@ -125,11 +142,13 @@ def _audit_row(cfg, plan, src, reader, eps, teacher, branch: str, ep_i: int, t: 
     bits = scope_bits(ann, masks.entities, ep.length, ep_i)
     cached_diff, fresh_diff = 0.0, 0.0
     rel = {v: relevance_masks(ann, masks, v) for v in views}
+    usable = annotation_usable(ann)
     for s in SCOPES:
         row = (atoms.frame == t)
         sel = row & select_atoms(atoms.code, bits[s][atoms.frame])
         num, mass = sum_atoms(atoms.view.astype(np.int64), atoms.sums, atoms.mass, sel, len(views))
-        w = np.stack([patch_coverage(rel[v][s][t], teacher.grid_map(*masks.shapes[v])).reshape(-1) for v in views])
+        w = np.stack([patch_coverage(rel[v][s][t] if usable or s == "full" else np.zeros_like(rel[v][s][t]), teacher.grid_map(*masks.shapes[v])).reshape(-1)
+                      for v in views])
         if branch == "geometry":
             again = geometry_target_from_sums(num[None], mass[None])["target"][0]
             direct = geometry_target(fresh[None], w[None])["target"][0]

@@ -17,15 +17,22 @@ from ..annotators.base import Subtask
 from ..atomic import write_json_atomic
 from ..components import require_installed
 from ..config import ANNOTATORS, RunConfig
-from ..engine import Stage, UnitContext
+from ..engine import UnitContext
 from ..errors import DataError
 from ..hashing import sha256_json
-from .common import ANNOTATION_FILE, TaskLookup, task_spec_for
+from .annotation_files import ANNOTATION_FILE
+from .common import BackendStage, TaskLookup, task_spec_for
 
 
-class AnnotateStage(Stage):
+class AnnotateStage(BackendStage):
     name = "annotate"
     version = "2"
+    registry = ANNOTATORS
+    field_path = "stages.annotate"
+    reads = {"ingest": ()}
+
+    def component(self, config: RunConfig):
+        return config.stages.annotate
 
     def params(self, config: RunConfig) -> dict[str, Any]:
         p = config.stages.annotate

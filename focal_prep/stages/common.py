@@ -1,24 +1,30 @@
-"""Helpers shared by stages: the task manifest, reading upstream unit outputs."""
+"""Helpers shared by stages: the task manifest, reading masks and teacher caches.
+
+What a stage imports here enters its code fingerprint, so this module imports nothing about
+annotations (``annotation_files.py``): the teacher stages, which never read one, must not
+re-run when the annotators' code changes.
+"""
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
-from ..annotators import AnnotationRecord
 from ..atomic import load_npz, write_npz_atomic
 from ..config import RunConfig, TaskManifest, TaskSpec, load_task_manifest
+from ..engine.stage import Resources, Stage, component_resources
 from ..errors import DataError
 from ..hashing import sha256_file
-from ..masks import EpisodeMasks
-from ..sources import EpisodeInfo
+from ..masks.storage import EpisodeMasks
+
+if TYPE_CHECKING:
+    from ..sources import EpisodeInfo
 
 SCOPES = ("subtask", "task", "full")
-ANNOTATION_FILE = "annotation.json"
 MASKS_FILE = "masks.npz"
 ATOMS_FILE = "atoms.npz"
 
@@ -117,28 +123,14 @@ def read_atoms(unit_dir: Path) -> AtomSums:
         raise DataError(f"unreadable teacher cache: {type(e).__name__}: {e}", file=str(unit_dir / ATOMS_FILE)) from None
 
 
-def read_annotation(unit_dir: Path) -> AnnotationRecord:
-    return AnnotationRecord.from_json(json.loads((unit_dir / ANNOTATION_FILE).read_text()))
-
-
 def read_masks(unit_dir: Path) -> EpisodeMasks:
     return EpisodeMasks.load(unit_dir / MASKS_FILE)
 
 
-def relevance_masks(ann: AnnotationRecord, masks: EpisodeMasks, view: str) -> dict[str, np.ndarray]:
-    """SPEC 3: the relevance mask of each scope, [T, H, W] bool."""
-    from ..math.schedule import subtask_of_frames
-
-    T = ann.length
-    h, w = masks.shapes[view]
-    sub = subtask_of_frames(ann.starts, T)
-    per_frame = [ann.subtasks[i].entities for i in sub]
-    task_ents = sorted({e for st in ann.subtasks for e in st.entities})
-    return {
-        "subtask": masks.union(view, per_frame),
-        "task": masks.union(view, task_ents) if task_ents else np.zeros((T, h, w), bool),
-        "full": np.ones((T, h, w), bool),
-    }
+def decode_libraries(config: RunConfig) -> list[str]:
+    """The libraries that decode a dataset's frames (their versions change the pixels)."""
+    vb = config.dataset.video_backend
+    return ["av", "pillow"] + (["torchcodec"] if vb in ("torchcodec", "auto") else [])
 
 
 def check_finite(arr: np.ndarray, what: str, episode: int, frames: list[int] | np.ndarray) -> None:
@@ -148,3 +140,57 @@ def check_finite(arr: np.ndarray, what: str, episode: int, frames: list[int] | n
     if bad.any():
         first = int(np.nonzero(bad.reshape(bad.shape[0], -1).any(axis=1))[0][0])
         raise DataError(f"{what} contain NaN or Inf", episode=episode, frame=int(frames[first]))
+
+
+# ----------------------------------------------------------------------------- backend stages
+
+DECODER_MODULE = "focal_prep.sources.lerobot_dataset"  # the code that turns a dataset into frames
+
+
+class BackendStage(Stage):
+    """A stage that runs one configured backend of a component registry (an annotator, a
+    mask source, a teacher). Its fingerprint holds the stage's code and libraries plus that
+    backend's, and no other backend's; its units ask for the backend's resources (the
+    registry line's defaults, overridden by ``resources:`` on the component)."""
+
+    registry: ClassVar[Any]
+    field_path: ClassVar[str]  # where the component sits in a run config (for messages)
+    decodes: ClassVar[bool] = False  # the stage itself reads the dataset's frames
+
+    def component(self, config: RunConfig) -> Any:
+        """The configured backend's params (None: no backend configured)."""
+        raise NotImplementedError
+
+    def _backend(self, config: RunConfig) -> tuple[Any, Any]:
+        p = self.component(config)
+        return (p, None) if p is None else (p, self.registry.backend_of(p))
+
+    def _decodes(self, config: RunConfig) -> bool:
+        _, b = self._backend(config)
+        return self.decodes or bool(b is not None and b.decodes)
+
+    def code_modules(self, config: RunConfig) -> list[str]:
+        _, b = self._backend(config)
+        return [type(self).__module__, *(b.code_modules() if b is not None else []), *([DECODER_MODULE] if self._decodes(config) else [])]
+
+    def libraries(self, config: RunConfig, spec: Any) -> list[str]:
+        p, b = self._backend(config)
+        names = [*spec.libraries, *(b.library_names(p) if b is not None else []), *(decode_libraries(config) if self._decodes(config) else [])]
+        return sorted(set(names))
+
+    def unit_gpus(self, config: RunConfig) -> float:
+        """The GPUs one unit asks for (the backend's default or the user's override)."""
+        p, b = self._backend(config)
+        return 0.0 if b is None else component_resources(Resources(), b, p).gpus
+
+    def resources(self, config: RunConfig, spec: Any) -> Resources:
+        p, b = self._backend(config)
+        if b is None:
+            return spec.resources
+        res = component_resources(spec.resources, b, p)
+        if getattr(p, "device", None) == "cuda" and res.gpus == 0:
+            from ..errors import ConfigError
+
+            raise ConfigError(f"{config.source_path}: {self.field_path}: device 'cuda' with resources.gpus 0: a unit that asks for no GPU "
+                              "gets none (set gpus, or device: auto/cpu)")
+        return res

@@ -15,24 +15,28 @@ import numpy as np
 
 from ..components import require_installed
 from ..config import GEOMETRY_TEACHERS, RunConfig
-from ..engine import Stage, UnitContext
+from ..engine import UnitContext
 from ..errors import DataError
 from ..teachers import geometry_teacher_identity, make_geometry_teacher
-from ..teachers.base import with_resolved_paths
-from .common import ATOMS_FILE, read_masks
+from ..teachers.base import check_precision, with_resolved_paths
+from .common import ATOMS_FILE, MASKS_FILE, BackendStage, read_masks
 from .teacher_pass import episode_atoms, run_teacher
 
 
-class GeometryStage(Stage):
+class GeometryStage(BackendStage):
     name = "geometry"
     version = "2"
+    registry = GEOMETRY_TEACHERS
+    field_path = "stages.geometry.teacher"
+    decodes = True
+    reads = {"ingest": (), "masks": (MASKS_FILE,)}
+
+    def component(self, config: RunConfig):
+        return config.stages.geometry.teacher
 
     def params(self, config: RunConfig) -> dict[str, Any]:
         p = config.stages.geometry
-        return {"teacher": geometry_teacher_identity(with_resolved_paths(p.teacher, config)), "views": list(config.views.geometry)}
-
-    def code_modules(self, config: RunConfig) -> list[str]:
-        return [type(self).__module__, GEOMETRY_TEACHERS.backend_of(config.stages.geometry.teacher).module]
+        return {"teacher": geometry_teacher_identity(with_resolved_paths(p.teacher, config), self.unit_gpus(config)), "views": list(config.views.geometry)}
 
     def check(self, config: RunConfig, episodes) -> None:
         require_installed("stages.geometry.teacher.kind", GEOMETRY_TEACHERS, config.stages.geometry.teacher)
@@ -42,6 +46,7 @@ class GeometryStage(Stage):
         assert ep is not None
         p = ctx.config.stages.geometry
         teacher = make_geometry_teacher(with_resolved_paths(p.teacher, ctx.config))  # built once per worker process
+        check_precision(teacher, ctx.params["teacher"], self.field_path)
         views = ctx.params["views"]
         masks = read_masks(ctx.upstream["masks"])
         frames = [ctx.source.frames(ep, v) for v in views]  # V x [T,H,W,3]

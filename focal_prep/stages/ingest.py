@@ -11,11 +11,18 @@ from typing import Any
 from ..atomic import write_json_atomic
 from ..config import RunConfig
 from ..engine import Stage, UnitContext
+from .common import DECODER_MODULE, decode_libraries
 
 
 class IngestStage(Stage):
     name = "ingest"
     version = "1"
+
+    def code_modules(self, config: RunConfig) -> list[str]:
+        return [type(self).__module__, DECODER_MODULE]
+
+    def libraries(self, config: RunConfig, spec) -> list[str]:
+        return sorted({*spec.libraries, *(decode_libraries(config) if config.stages.ingest.decode_check else [])})
 
     def params(self, config: RunConfig) -> dict[str, Any]:
         views = list(dict.fromkeys([*config.views.geometry, config.views.motion]))

@@ -18,16 +18,22 @@ import numpy as np
 from ..atomic import write_json_atomic
 from ..components import require_installed
 from ..config import MASK_SOURCES, RunConfig
-from ..engine import Stage, UnitContext
+from ..engine import UnitContext
 from ..masks import EpisodeMasks, make_mask_source
 from ..math.atoms import MAX_ENTITIES
 from ..errors import DataError
-from .common import MASKS_FILE, TaskLookup, episode_entities, task_spec_for
+from .common import MASKS_FILE, BackendStage, TaskLookup, episode_entities, task_spec_for
 
 
-class MasksStage(Stage):
+class MasksStage(BackendStage):
     name = "masks"
     version = "2"
+    registry = MASK_SOURCES
+    field_path = "stages.masks"
+    reads = {"ingest": ()}
+
+    def component(self, config: RunConfig):
+        return config.stages.masks
 
     def views(self, config: RunConfig) -> list[str]:
         return list(dict.fromkeys([*config.views.geometry, config.views.motion]))
@@ -35,9 +41,6 @@ class MasksStage(Stage):
     def params(self, config: RunConfig) -> dict[str, Any]:
         p = config.stages.masks
         return {"source": make_mask_source(p, config).identity(), "views": self.views(config), "near_full_fraction": p.near_full_fraction}
-
-    def code_modules(self, config: RunConfig) -> list[str]:
-        return [type(self).__module__, MASK_SOURCES.backend_of(config.stages.masks).module]
 
     def check(self, config: RunConfig, episodes) -> None:
         p = config.stages.masks

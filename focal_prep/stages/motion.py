@@ -15,24 +15,29 @@ import numpy as np
 
 from ..components import require_installed
 from ..config import MOTION_TEACHERS, RunConfig
-from ..engine import Stage, UnitContext
+from ..engine import UnitContext
 from ..math.schedule import clip_complete, clip_frames
 from ..teachers import make_motion_teacher, motion_teacher_identity
-from ..teachers.base import with_resolved_paths
-from .common import ATOMS_FILE, AtomSums, read_masks
+from ..teachers.base import check_precision, with_resolved_paths
+from .common import ATOMS_FILE, MASKS_FILE, AtomSums, BackendStage, read_masks
 from .teacher_pass import episode_atoms, run_teacher
 
 
-class MotionStage(Stage):
+class MotionStage(BackendStage):
     name = "motion"
     version = "2"
+    registry = MOTION_TEACHERS
+    field_path = "stages.motion.teacher"
+    decodes = True
+    reads = {"ingest": (), "masks": (MASKS_FILE,)}
+
+    def component(self, config: RunConfig):
+        return config.stages.motion.teacher
 
     def params(self, config: RunConfig) -> dict[str, Any]:
         p = config.stages.motion
-        return {"teacher": motion_teacher_identity(with_resolved_paths(p.teacher, config)), "view": config.views.motion, "horizon": config.horizon, "clip_frames": config.clip_frames}
-
-    def code_modules(self, config: RunConfig) -> list[str]:
-        return [type(self).__module__, MOTION_TEACHERS.backend_of(config.stages.motion.teacher).module]
+        return {"teacher": motion_teacher_identity(with_resolved_paths(p.teacher, config), self.unit_gpus(config)), "view": config.views.motion,
+                "horizon": config.horizon, "clip_frames": config.clip_frames}
 
     def check(self, config: RunConfig, episodes) -> None:
         require_installed("stages.motion.teacher.kind", MOTION_TEACHERS, config.stages.motion.teacher)
@@ -41,6 +46,7 @@ class MotionStage(Stage):
         ep = ctx.episode
         assert ep is not None
         teacher = make_motion_teacher(with_resolved_paths(ctx.config.stages.motion.teacher, ctx.config))  # built once per worker process
+        check_precision(teacher, ctx.params["teacher"], self.field_path)
         view, H, K = ctx.params["view"], ctx.params["horizon"], ctx.params["clip_frames"]
         masks = read_masks(ctx.upstream["masks"])
         frames = ctx.source.frames(ep, view)
@@ -71,7 +77,8 @@ def _with_incomplete_anchors(res: AtomSums, atoms: dict, complete: np.ndarray, d
     f = [res.frame] + [np.full(len(atoms[t][0]), t, np.int32) for t in extra]
     c = [res.code] + [atoms[t][0].astype(np.int64) for t in extra]
     m = [res.mass] + [atoms[t][1].sum(axis=1) for t in extra]
-    s = [res.sums] + [np.zeros((len(atoms[t][0]), dim), np.float32) for t in extra]
+    # an episode no longer than the horizon has no clip at all: no teacher rows, every anchor here
+    s = [res.sums.reshape(len(res.code), dim)] + [np.zeros((len(atoms[t][0]), dim), np.float32) for t in extra]
     frame = np.concatenate(f).astype(np.int32)
     code = np.concatenate(c)
     order = np.lexsort((code, frame))

@@ -22,7 +22,8 @@ from ..math.atoms import entity_bits, select_atoms, sum_atoms
 from ..math.pooling import geometry_target_from_sums, motion_target_from_sums
 from ..math.schedule import clip_frames, subtask_of_frames
 from ..math.stats import Moments
-from .common import SCOPES, AtomSums, read_annotation, read_atoms, read_masks
+from .annotation_files import read_annotation
+from .common import SCOPES, AtomSums, read_atoms, read_masks
 
 OUTPUTS = {"geometry": "geometry.npz", "motion": "motion.npz"}
 
@@ -30,6 +31,7 @@ OUTPUTS = {"geometry": "geometry.npz", "motion": "motion.npz"}
 class PoolStage(Stage):
     name = "pool"
     version = "1"
+    reads = {"annotate": ("annotation.json",), "masks": ("masks.npz",), "geometry": ("atoms.npz",), "motion": ("atoms.npz",)}
 
     def params(self, config: RunConfig) -> dict[str, Any]:
         return {"geometry_views": list(config.views.geometry), "motion_view": config.views.motion,

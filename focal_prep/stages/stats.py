@@ -24,6 +24,7 @@ TRAIN = "train"
 class StatsStage(Stage):
     name = "stats"
     version = "1"
+    reads = {"pool": tuple(f for f, _ in BRANCHES.values())}
 
     def params(self, config: RunConfig) -> dict[str, Any]:
         return {"std_floor": config.stages.stats.std_floor, "split": config.split.model_dump(mode="json"), "train_split": TRAIN}

@@ -64,13 +64,38 @@ def _teacher_class(registry: Any, params: Any) -> type:
     return registry.implementation(params)
 
 
-def geometry_teacher_identity(params: Any) -> dict[str, Any]:
-    """The teacher's manifest identity, computed without building (loading) it."""
-    return _teacher_class(GEOMETRY_TEACHERS, params).describe(params)
+def planned_precision(params: Any, gpus: float, field: str) -> dict[str, str]:
+    """Where the teacher's units will run and at which precision, resolved at plan time from
+    its ``device``/``dtype`` and its GPU request (``engine.devices``); the CPU reference
+    teachers, which have neither, compute in float32 on the CPU."""
+    from ..engine.devices import planned_precision as plan
+
+    if not hasattr(params, "dtype"):
+        return {"device": "cpu", "dtype": "fp32"}
+    return plan(params.dtype, getattr(params, "device", "auto"), gpus, field)
 
 
-def motion_teacher_identity(params: Any) -> dict[str, Any]:
-    return _teacher_class(MOTION_TEACHERS, params).describe(params)
+def geometry_teacher_identity(params: Any, gpus: float = 0) -> dict[str, Any]:
+    """The teacher's manifest identity, computed without building (loading) it, with the
+    precision it will run at (``resolved_precision``: fp32 on a CPU and bf16 on an H100 are
+    different results, so they have different fingerprints)."""
+    return {**_teacher_class(GEOMETRY_TEACHERS, params).describe(params), "resolved_precision": planned_precision(params, gpus, "stages.geometry.teacher")}
+
+
+def motion_teacher_identity(params: Any, gpus: float = 0) -> dict[str, Any]:
+    return {**_teacher_class(MOTION_TEACHERS, params).describe(params), "resolved_precision": planned_precision(params, gpus, "stages.motion.teacher")}
+
+
+def check_precision(teacher: Any, identity: dict[str, Any], field: str) -> None:
+    """In the worker: the teacher must run at the precision its fingerprint says (a unit
+    planned for a GPU that lands on a CPU-only worker is refused, not silently fp32)."""
+    from ..errors import ConfigError
+
+    planned = (identity.get("resolved_precision") or {}).get("dtype")
+    actual = getattr(teacher, "precision", "fp32")
+    if planned is not None and actual != planned:
+        raise ConfigError(f"{field}: planned to run at {planned} on {identity['resolved_precision'].get('device')}, but this worker "
+                          f"runs it at {actual} (device {getattr(teacher, 'device', 'cpu')}); plan and run with the same devices, or set the dtype/device explicitly")
 
 
 def geometry_grid_map(params: Any, height: int, width: int) -> GridMap:

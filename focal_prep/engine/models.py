@@ -76,11 +76,21 @@ def clear_models() -> None:
         _USERS.clear()
 
 
+def set_unit_gpus(gpus: float | None) -> None:
+    """The GPUs the unit this thread runs asked for (its backend's ``resources.gpus``; set by
+    the executor). A unit of a CPU-declared backend never gets CUDA from ``worker_device``,
+    even in a worker pinned to a GPU for another stage's units."""
+    _STAGE.gpus = gpus
+
+
 def worker_device(prefer: str = "auto") -> str:
-    """'cuda:0' when CUDA is usable in this process (the engine pins one GPU per worker), else
-    'cpu'. ``prefer`` = 'cpu' or 'cuda' forces one (an explicit 'cuda' without CUDA raises)."""
+    """'cuda:0' when CUDA is usable in this process (the engine pins one GPU per worker) and
+    the unit running asked for a GPU, else 'cpu'. ``prefer`` = 'cpu' or 'cuda' forces one (an
+    explicit 'cuda' without CUDA raises)."""
     if prefer == "cpu":
         return "cpu"
+    if prefer == "auto" and getattr(_STAGE, "gpus", None) == 0:
+        return "cpu"  # a CPU-declared unit: CUDA only by accident
     try:
         import torch
 

@@ -5,19 +5,21 @@ The planner, fingerprints and unit store are the project's own; Ray only moves p
 private temporary folder renamed into place, so a unit is either complete or absent, and an
 attempt that dies leaves no partial unit).
 
-- CPU stages (``resources.gpus == 0``) run as Ray tasks with ``num_cpus``/``memory`` from
-  the stage's declared resources.
-- Model-backed stages (``resources.gpus > 0``) run on a pool of actors, each with the
-  stage's ``num_gpus``; an actor runs many units in one process, so
-  ``engine.models.shared_model`` builds its teacher once. Ray sets ``CUDA_VISIBLE_DEVICES``
+- A stage's resources are its configured backend's (the registry line's defaults, or the
+  user's ``resources:`` on the component). CPU stages (``gpus == 0``) run as Ray tasks with
+  ``num_cpus``/``memory`` from them; Ray hides every GPU from them.
+- Model-backed stages (``gpus > 0``) and I/O-bound ones (``concurrency > 1``: a model
+  server's client) run on a pool of actors, each with the stage's ``num_gpus``; an actor runs
+  many units in one process (``concurrency`` of them at once, on threads), so
+  ``engine.models.shared_model`` builds its model once. Ray sets ``CUDA_VISIBLE_DEVICES``
   for each actor, so ``worker_device()`` is ``cuda:0`` inside it. On a cluster without GPUs
-  the actors request none (the reference teachers run on CPU).
+  the actors request none (the model runs on CPU).
 - Units stream in as the runner finds them ready, from several stages at once; at most
   ``2 x`` (pool size or task concurrency) units of a stage are in flight.
 - A unit whose worker died (``RayActorError``, ``WorkerCrashedError``, ``NodeDiedError``,
-  lost objects) or that raised an unexpected exception is retried up to ``max_retries``
-  times; a ``FocalPrepError`` (bad input: deterministic) is reported at once, like the local
-  executor does. An attempt that died after its rename is found on disk and not rerun.
+  lost objects) is reported as a transient failure, which the runner retries (with backoff,
+  up to ``executor.max_retries``); an attempt that died after its rename is found on disk and
+  not rerun.
 - Each unit's log records (every logger, INFO and up) are appended to
   ``<output_root>/logs/<stage>/<unit>.log``, one header line per attempt.
 - At start-up a probe checks that the output root is one shared filesystem: one task per
@@ -86,8 +88,9 @@ def run_unit_shared(task: UnitTask, episodes: list, attempt: int, cpus: float = 
 
 
 class UnitActor:
-    """One model-backed worker: runs units one at a time in a single process, so every
-    ``shared_model`` it builds (a teacher) is built once for all its units."""
+    """One model-backed worker: runs units in a single process (one at a time, or up to the
+    stage's ``concurrency`` at once on threads), so every ``shared_model`` it builds (a
+    teacher) is built once for all its units."""
 
     def __init__(self, cpus: float = 1) -> None:
         self.cpus = cpus
@@ -147,6 +150,11 @@ def check_shared_root(output_root: Path, run_on_workers: Callable[[str, str], li
             p.unlink(missing_ok=True)
         with contextlib.suppress(OSError):
             probe.rmdir()
+
+
+def uses_actors(res: Resources) -> bool:
+    """Model-backed (a GPU) or I/O-bound (several units at once) stages run on actors."""
+    return res.gpus > 0 or res.concurrency > 1
 
 
 def actor_demand(res: Resources, cluster_has_gpus: bool) -> dict[str, float]:
@@ -220,7 +228,7 @@ class RayExecutor(Executor):
     def __init__(self, address: str = "auto", pool_size: int | None = None, max_retries: int = 2, probe: bool = True) -> None:
         self.address = address
         self.pool_size = pool_size
-        self.max_retries = max_retries
+        self.max_retries = max_retries  # kept for callers; the runner retries (executor.max_retries)
         self.probe = probe
         import_ray()  # a missing extra fails here, before any unit runs
         self._ray = None
@@ -318,9 +326,9 @@ class RayExecutor(Executor):
         if spec.resources.gpus > 0 and "GPU" not in demand:
             log.warning("stage %s declares %g GPU(s) per worker but the Ray cluster has none: its workers run on CPU", spec.name, spec.resources.gpus, extra={"stage": spec.name, "episode": "-"})
         opts = {"num_cpus": demand["CPU"], "num_gpus": demand.get("GPU", 0), "memory": int(demand["memory"])}
-        if spec.resources.gpus > 0:
+        if uses_actors(spec.resources):
             pool_size_for(spec.name, demand, cluster, self.pool_size)  # a ConfigError if it can never fit
-            lane = _Lane(spec, demand, True, ray.remote(UnitActor).options(max_restarts=0, **opts))
+            lane = _Lane(spec, demand, True, ray.remote(UnitActor).options(max_restarts=0, max_concurrency=spec.resources.concurrency, **opts))
         else:
             fits = pool_size_for(spec.name, demand, cluster, None)
             lane = _Lane(spec, demand, False, ray.remote(run_unit_shared).options(max_retries=0, **opts), limit=2 * fits)
@@ -386,7 +394,7 @@ class RayExecutor(Executor):
         lane = self._lane(spec)
         if lane.use_actors:
             self._grow(lane)
-            return 2 * len(lane.pool) - lane.in_flight - len(lane.retry)
+            return 2 * spec.resources.concurrency * len(lane.pool) - lane.in_flight - len(lane.retry)
         return lane.limit - lane.in_flight - len(lane.retry)
 
     def busy(self) -> bool:
@@ -396,7 +404,7 @@ class RayExecutor(Executor):
         lane = self._lane(task.spec)
         cfg = task.context.config
         self._check_root(cfg.path(cfg.output_root))
-        self._send(lane, _Attempt(task, 1))
+        self._send(lane, _Attempt(task, task.attempt))
 
     def _send(self, lane: _Lane, a: _Attempt) -> None:
         ray = self._ray
@@ -408,9 +416,9 @@ class RayExecutor(Executor):
         if lane.use_actors:
             a.worker = min(lane.pool, key=lambda w: lane.load.get(id(w), 0))
             lane.load[id(a.worker)] = lane.load.get(id(a.worker), 0) + 1
-            ref = a.worker.run.remote(task, episodes, a.number)
+            ref = a.worker.run.remote(task, episodes, task.attempt)
         else:
-            ref = lane.run.remote(task, episodes, a.number, lane.demand["CPU"])
+            ref = lane.run.remote(task, episodes, task.attempt, lane.demand["CPU"])
         lane.in_flight += 1
         self._in_flight[ref] = (lane, a)
 
@@ -440,21 +448,19 @@ class RayExecutor(Executor):
         return results
 
     def _settle(self, lane: _Lane, a: _Attempt, ref: Any) -> UnitResult | None:
-        """The unit's result, or None when it is retried."""
+        """The unit's result: its own, or a transient failure when its worker died (the runner
+        retries it; an attempt that died after its rename is found on disk and kept)."""
         ray = self._ray
         if lane.use_actors:
             lane.load[id(a.worker)] = lane.load.get(id(a.worker), 1) - 1
         try:
             res: UnitResult = ray.get(ref)
-            retriable = res.status == "failed" and res.error_kind == "unexpected"
-            reason = res.message
         except ray.exceptions.RayError as e:
             name = type(e).__name__
             kinds = {c.__name__ for c in type(e).__mro__}
             died = bool(kinds & set(_WORKER_DIED))
-            retriable = not (kinds & set(_NOT_RETRIED))
             reason = f"worker died: {name}: {str(e).splitlines()[0] if str(e) else ''}" if died else f"{name}: {e}"
-            res = _committed(a.task) or _failed(a.task, reason)
+            res = _committed(a.task) or _failed(a.task, reason, "config" if kinds & set(_NOT_RETRIED) else "transient")
             if died and lane.use_actors and a.worker in lane.pool:
                 with contextlib.suppress(Exception):
                     ray.kill(a.worker, no_restart=True)
@@ -462,15 +468,7 @@ class RayExecutor(Executor):
                 lane.load.pop(id(a.worker), None)
                 self._grow(lane)  # a fresh actor in its place
             if res.status == "ok":
-                retriable = False
                 log.warning("%s %s: %s after its output was committed; kept", a.task.spec.name, a.task.unit, reason, extra=_extra(a.task))
-        if res.status == "failed" and retriable and a.number <= self.max_retries:
-            log.warning("%s %s attempt %d failed, retrying: %s", a.task.spec.name, a.task.unit, a.number, reason.splitlines()[0], extra=_extra(a.task))
-            _clean_attempt_leftovers(a.task)
-            lane.retry.append(_Attempt(a.task, a.number + 1))
-            return None
-        if res.status == "failed" and a.number > 1:
-            res = replace(res, message=f"{reason} (gave up after {a.number} attempts)")
         return res
 
     def stage_done(self, name: str) -> None:
@@ -502,9 +500,9 @@ def _extra(task: UnitTask) -> dict[str, Any]:
     return {"stage": task.spec.name, "episode": ep}
 
 
-def _failed(task: UnitTask, message: str) -> UnitResult:
+def _failed(task: UnitTask, message: str, kind: str = "transient") -> UnitResult:
     ep = task.context.episode.episode_index if task.context.episode else None
-    return UnitResult(task.spec.name, task.unit, ep, "failed", message, error_kind="worker")
+    return UnitResult(task.spec.name, task.unit, ep, "failed", message, error_kind=kind)
 
 
 def _committed(task: UnitTask) -> UnitResult | None:
@@ -520,17 +518,9 @@ def _committed(task: UnitTask) -> UnitResult | None:
         return None
     if rec.get("fingerprint") != task.fingerprint:
         return None
+    from .planner import record_digests
+
     ep = task.context.episode.episode_index if task.context.episode else None
     excluded = rec.get("excluded")
-    return UnitResult(task.spec.name, task.unit, ep, "excluded" if excluded else "ok", excluded or "", 0.0, rec.get("summary") or {})
-
-
-def _clean_attempt_leftovers(task: UnitTask) -> None:
-    """Remove the temporary folders of this unit's dead attempts (one attempt runs at a
-    time per unit, so none of them is still being written)."""
-    import shutil
-
-    parent = task.final_dir.parent
-    if parent.exists():
-        for d in parent.glob(f".tmp-{task.final_dir.name}-*"):
-            shutil.rmtree(d, ignore_errors=True)
+    return UnitResult(task.spec.name, task.unit, ep, "excluded" if excluded else "ok", excluded or "", 0.0, rec.get("summary") or {},
+                      digests=record_digests(rec))

@@ -1,5 +1,5 @@
-"""Command line: ``focal-prep run | status | plan | verify | audit | inspect | review | manifest |
-export | convert | demo``.
+"""Command line: ``focal-prep run | status | unlock | plan | verify | audit | inspect | review |
+manifest | export | convert | demo``.
 
 Heavy imports (lerobot, torch, rerun) happen inside the commands that need them, so that
 ``focal-prep --help`` answers at once.
@@ -96,7 +96,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         getattr(executor, "close", lambda: None)()
     write_json_atomic(cfg.path(cfg.output_root) / "reports" / "last_run.json", report.to_json())
     print(f"focal-prep run {args.config}:")
-    print(report.describe())
+    print(report.describe(debug=getattr(args, "debug", False)))
     if cfg.stages.release is not None and "release" in plan.selected and report.ok:
         print(f"release: {cfg.path(cfg.output_root) / 'releases' / cfg.stages.release.name / cfg.stages.release.version}")
     return 0 if report.ok else 1
@@ -115,6 +115,54 @@ def cmd_status(args: argparse.Namespace) -> int:
         done = c.get("cached", 0) + c.get("excluded", 0)
         extra = ", ".join(f"{v} {k}" for k, v in sorted(c.items()) if k != "cached")
         print(f"  {name:9s} {done}/{total} done" + (f" ({extra})" if extra else ""))
+    _print_leases(plan.store)
+    return 0
+
+
+def _print_leases(store) -> None:
+    """The runs holding this output root and what they claim (``focal-prep status``)."""
+    leases, claims = store.leases(), store.claims()
+    if not leases and not claims:
+        print("  no run holds this output root")
+        return
+    per_run: dict[str, list] = {}
+    for c in claims:
+        per_run.setdefault(c.holder.run_id if c.holder else "?", []).append(c)
+    for ls in leases:
+        who = ls.holder.describe() if ls.holder else f"lease file {ls.path}"
+        n = len(per_run.pop(ls.run_id, []))
+        print(f"  lease {ls.run_id}: {who}: {'ALIVE' if ls.alive else 'dead'} ({ls.why}); {n} claim(s)")
+    for run_id, cs in sorted(per_run.items()):
+        for c in cs:
+            print(f"  claim {c.describe()}")
+
+
+def cmd_unlock(args: argparse.Namespace) -> int:
+    """Break leases and claims by hand (a run on a host that will never come back, when its
+    TTL is too long to wait for). A live run's are refused unless --force."""
+    from .config import load_run_config
+    from .engine.store import UnitStore
+    from .errors import ConfigError
+
+    cfg = load_run_config(args.config)
+    store = UnitStore(cfg.path(cfg.output_root))
+    if not args.all and not args.run:
+        _print_leases(store)
+        print("name the run to unlock with --run RUN_ID, or --all")
+        return 0
+    leases = [ls for ls in store.leases() if args.all or ls.run_id == args.run]
+    claims = [c for c in store.claims() if args.all or (c.holder is not None and c.holder.run_id == args.run)]
+    if args.run and not leases and not claims:
+        raise ConfigError(f"--run {args.run}: no lease or claim of that run in {store.root}")
+    live = [x for x in [*leases, *claims] if x.alive]
+    if live and not args.force:
+        raise ConfigError(f"{len(live)} of these are held by a live run ({live[0].why}); stop that run first, or pass --force")
+    for ls in leases:
+        store.break_lease(ls.run_id)
+        print(f"broke lease {ls.run_id} ({ls.why})")
+    for c in claims:
+        store.break_claim(c.key)
+        print(f"broke claim {c.describe()}")
     return 0
 
 
@@ -270,9 +318,16 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--quiet", action="store_true", help="no progress bars")
     r.set_defaults(func=cmd_run)
 
-    s = sub.add_parser("status", help="progress per stage")
+    s = sub.add_parser("status", help="progress per stage, and the runs holding the output root (leases, claims)")
     s.add_argument("config")
     s.set_defaults(func=cmd_status)
+
+    ul = sub.add_parser("unlock", help="break the leases and claims of a run that will not come back")
+    ul.add_argument("config")
+    ul.add_argument("--run", help="the run id (focal-prep status lists them)")
+    ul.add_argument("--all", action="store_true", help="every lease and claim of this output root")
+    ul.add_argument("--force", action="store_true", help="also when the holder looks alive")
+    ul.set_defaults(func=cmd_unlock)
 
     v = sub.add_parser("verify", help="check a release: schema, hashes, shapes, rows, validity, statistics")
     v.add_argument("release", help="release folder or its manifest.json")

@@ -25,18 +25,18 @@ def atom_sums(features, weights: np.ndarray) -> np.ndarray:
 
     features [..., P, D] (np.ndarray, or a torch.Tensor that may live on a GPU: the reduction
     runs there and only the small sums come back), weights [..., A, P] (A masks per feature
-    map; zero rows are padding) -> float64 np.ndarray [..., A, D]. Computed in float32 (the
-    features' precision; relative error ~1e-7 over ~2000 patches)."""
+    map; zero rows are padding) -> float64 np.ndarray [..., A, D]. Accumulated in float64 (the
+    cache stores float32: accumulating in float32 loses up to 1e-5 relative where positive and
+    negative features cancel over ~2000 patches; float64 keeps it at float32's rounding)."""
     if type(features).__module__.startswith("torch"):
         import torch
 
-        w = torch.as_tensor(np.asarray(weights, dtype=np.float32), device=features.device)
+        dt = torch.float32 if features.device.type == "mps" else torch.float64  # MPS has no float64
+        w = torch.as_tensor(np.asarray(weights, dtype=np.float64), device=features.device).to(dt)
         with torch.inference_mode():
-            out = torch.matmul(w, features.to(torch.float32))
+            out = torch.matmul(w, features.to(dt))
         return out.double().cpu().numpy()
-    f = np.asarray(features)
-    dt = np.float64 if f.dtype == np.float64 else np.float32
-    return np.matmul(np.asarray(weights, dtype=dt), f.astype(dt, copy=False)).astype(np.float64)
+    return np.matmul(np.asarray(weights, dtype=np.float64), np.asarray(features, dtype=np.float64))
 
 
 def pool_from_sums(num: np.ndarray, mass: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

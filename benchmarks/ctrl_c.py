@@ -4,7 +4,7 @@ to stop, what it leaves, and whether a rerun finishes with the same bytes as a c
 1. a clean run (``--workers 2``): the reference release (then its output root is deleted:
    the manifest records the resolved config, output root included);
 2. the same command again; once its teachers are running (a geometry or motion
-   claim exists), SIGINT to its process group, as a terminal's Ctrl-C does; the time from
+   unit is being written), SIGINT to its process group, as a terminal's Ctrl-C does; the time from
    the signal to its exit, its exit code, the worker processes left;
 3. a rerun of the same command: its wall time, and whether its release is byte-identical
    to the reference.
@@ -54,7 +54,7 @@ def children(pid: int) -> int:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--after", type=float, default=0.0, help="seconds to wait after the first teacher claim")
+    ap.add_argument("--after", type=float, default=0.0, help="seconds to wait after the first teacher unit started")
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp())
     raw = yaml.safe_load((ROOT / "manifests/demo/robosuite.yaml").read_text())
@@ -73,7 +73,7 @@ def main() -> None:
 
         p = run_cmd(cfgs["interrupted"], args.workers, start_new_session=True)
         cache = tmp / "out" / "cache"
-        while p.poll() is None and not (list(cache.glob("geometry/*/.claim-*")) or list(cache.glob("motion/*/.claim-*"))):
+        while p.poll() is None and not (list(cache.glob("geometry/*/.tmp-*")) or list(cache.glob("motion/*/.tmp-*"))):
             time.sleep(0.05)
         time.sleep(args.after)
         t0 = time.perf_counter()

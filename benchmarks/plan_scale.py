@@ -9,8 +9,8 @@ shows the per-episode cost; a linear planner keeps time/episode flat across size
 
 Then the runner dispatches the whole plan to an executor that finishes every unit at once
 without computing it (``InstantExecutor``): the scheduler's own cost per unit (dependency
-bookkeeping, a claim file taken and released per unit, the record lookup), which must also
-stay flat per unit.
+bookkeeping, resolving the fingerprints of units whose upstream ran, one claim file taken and
+released per episode, the record lookup), which must also stay flat per unit.
 """
 
 from __future__ import annotations
@@ -92,7 +92,8 @@ def _instant_executor():
 
         def poll(self, timeout: float):
             done, self.queue = self.queue, []
-            return [UnitResult(t.spec.name, t.unit, t.context.episode.episode_index if t.context.episode else None, "ok") for t in done]
+            return [UnitResult(t.spec.name, t.unit, t.context.episode.episode_index if t.context.episode else None, "ok",
+                               digests={"files": {}, "excluded": None, "params": "", "summary": "", "fingerprint": t.fingerprint}) for t in done]
 
     return InstantExecutor
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from focal_prep.errors import TransientError
 from focal_prep.stages.ingest import IngestStage
 from focal_prep.stages.motion import MotionStage
 
@@ -21,12 +22,13 @@ def _attempt(ctx) -> int:
 
 
 class FlakyIngest(IngestStage):
-    """Episode 0 raises on its first attempt; episode 1 raises on every attempt."""
+    """A transient failure (a server that did not answer): episode 0 on its first attempt,
+    episode 1 on every attempt."""
 
     def run(self, ctx):
         n = _attempt(ctx)
         if ctx.episode.episode_index == 1 or n == 1:
-            raise RuntimeError(f"flaky ingest, attempt {n}")
+            raise TransientError(f"flaky ingest, attempt {n}")
         return super().run(ctx)
 
 

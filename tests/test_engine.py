@@ -61,10 +61,18 @@ def test_cache_and_invalidation(demo_copy):
     assert st["ingest"] == {"cached": 2} and st["masks"] == {"cached": 2} and st["geometry"] == {"cached": 2}
     assert st["annotate"] == {"cached": 1, "run": 1} and st["pool"] == {"run": 2}  # pool never ran before
     assert "per-episode input changed: entry_sha256" in plan.describe()
-    # a stage's parameter flows downstream through the fingerprints
+    # a stage's parameter flows downstream through the content of its output: pool waits for
+    # motion's new bytes, and re-runs because they differ
     assert run_plan(build_plan(cfg, until="pool"), progress=False).ok
     plan = build_plan(cfg2, until="pool")
-    assert "upstream changed: motion" in plan.describe()
+    assert st_of(plan, "pool") == {"run": 2} and all(u.pending for u in plan.units["pool"])
+    assert "after motion (kept if the output it reads comes out the same)" in plan.describe()
+    report = run_plan(plan, progress=False)
+    assert report.ok and [r.stage for r in report.results].count("pool") == 2
+
+
+def st_of(plan, stage):
+    return statuses(plan)[stage]
 
 
 def test_resume_after_crash_gives_the_same_bytes(demo_copy, tmp_path, monkeypatch):

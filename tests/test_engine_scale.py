@@ -66,28 +66,46 @@ def test_two_concurrent_runs_do_the_work_once(demo_copy):
                 ran[parts[0].rstrip(":")] = ran.get(parts[0].rstrip(":"), 0) + int(parts[1])
     assert ran["geometry"] == 2 and ran["motion"] == 2 and ran["release"] == 1, (ran, out_a, out_b)
     assert tree_bytes(release_dir(cfg_path)) == clean_release(cfg_path)
-    assert not list((cfg_path.parent / "out" / "cache").rglob(".claim-*"))
+    cache = cfg_path.parent / "out" / "cache"
+    assert not list(cache.glob(".claims/*")) and not list(cache.glob(".leases/*"))
 
 
-def test_ctrl_c_stops_within_seconds_and_a_rerun_finishes_with_the_same_bytes(demo_copy):
+def _wait_for(pattern_root: Path, pattern: str, p: subprocess.Popen, timeout: float = 600) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and p.poll() is None and not list(pattern_root.glob(pattern)):
+        time.sleep(0.05)
+    return bool(list(pattern_root.glob(pattern)))
+
+
+def test_ctrl_c_stops_a_run_and_a_rerun_finishes_with_the_same_bytes(demo_copy):
+    """SIGINT to the process group once a geometry unit is being written. No timing threshold
+    (a loaded CI machine): the run must stop with 130, not finish its units (it did once, on
+    a loaded machine); benchmarks/ctrl_c.py measures how fast."""
     cfg_path = demo_copy()
     assert run_plan(build_plan(load_run_config(cfg_path), until="masks"), progress=False).ok
     p = cli("run", cfg_path, "--workers", "2", "--quiet", start_new_session=True)
-    cache = cfg_path.parent / "out" / "cache" / "geometry"
-    deadline = time.monotonic() + 600
-    while time.monotonic() < deadline and not list(cache.rglob(".claim-*")):
-        time.sleep(0.1)
-    assert list(cache.rglob(".claim-*")), "the run never started its geometry units"
-    t0 = time.monotonic()
+    cache = cfg_path.parent / "out" / "cache"
+    assert _wait_for(cache, "geometry/*/.tmp-*", p), "the run never started its geometry units: " + (p.communicate()[0] if p.poll() is not None else "")
     os.killpg(p.pid, signal.SIGINT)  # Ctrl-C goes to the whole foreground process group
-    out = p.communicate(timeout=60)[0]
-    stopped = time.monotonic() - t0
+    out = p.communicate(timeout=300)[0]
     assert p.returncode == 130 and "interrupted" in out, out
-    assert stopped < 20, f"took {stopped:.1f} s to stop"  # measured figure in benchmarks; loose here for a loaded CI
+    assert len(list(cache.glob("pool/*/*/record.json"))) < 2, "the run went on after Ctrl-C"
     rerun = cli("run", cfg_path, "--quiet")
     out = rerun.communicate(timeout=900)[0]
     assert rerun.returncode == 0, out
     assert tree_bytes(release_dir(cfg_path)) == clean_release(cfg_path)
+
+
+def test_ctrl_c_while_workers_start_is_not_lost(demo_copy):
+    """SIGINT as soon as the run holds its lease, while it plans and starts its worker
+    processes: whenever it lands, the run stops with 130 (workers are born ignoring it)."""
+    cfg_path = demo_copy()
+    p = cli("run", cfg_path, "--workers", "2", "--quiet", start_new_session=True)
+    assert _wait_for(cfg_path.parent / "out" / "cache", ".leases/*.json", p, timeout=300), p.communicate()[0] if p.poll() is not None else "no lease"
+    os.killpg(p.pid, signal.SIGINT)
+    out = p.communicate(timeout=300)[0]
+    assert p.returncode == 130 and "interrupted" in out, out
+    assert not list((cfg_path.parent / "out" / "cache").glob(".leases/*")), "the lease outlived its run"
 
 
 def test_sigkill_mid_stage_then_rerun_gives_the_same_bytes(demo_copy):
@@ -104,7 +122,8 @@ def test_sigkill_mid_stage_then_rerun_gives_the_same_bytes(demo_copy):
     rerun = cli("run", cfg_path, "--quiet")
     out = rerun.communicate(timeout=900)[0]
     assert rerun.returncode == 0, out
-    assert not list((cfg_path.parent / "out" / "cache").rglob(".tmp-*")) and not list((cfg_path.parent / "out" / "cache").rglob(".claim-*"))
+    cache = cfg_path.parent / "out" / "cache"
+    assert not list(cache.rglob(".tmp-*")) and not list(cache.glob(".claims/*"))
     assert tree_bytes(release_dir(cfg_path)) == clean_release(cfg_path)
 
 
@@ -113,16 +132,21 @@ def test_a_killed_release_write_is_cleaned_and_rewritten(demo_copy):
     cfg = load_run_config(cfg_path)
     assert run_plan(build_plan(cfg, until="stats"), progress=False).ok
     rel = release_dir(cfg_path)
-    # what a SIGKILLed release write leaves: a temporary folder and a claim of a dead process
+    # what a SIGKILLed release write leaves: a temporary folder, a lease and a claim of a dead run
+    from focal_prep.engine.lease import Holder, boot_id
+
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True).stdout.strip()
-    leftover = rel.parent / f".tmp-{rel.name}-p{dead}-abc123"
+    h = Holder("20260101T000000-0000dead", os.uname().nodename, boot_id(), int(dead), None, 300, 0)
+    leftover = rel.parent / f".tmp-{rel.name}-r{h.run_id}-p{dead}-abc123"
     (leftover / "shards").mkdir(parents=True)
     (leftover / "shards" / "geometry_subtask-00000.npy").write_bytes(b"partial")
     plan = build_plan(cfg)
-    u = plan.units["release"][0]
-    claim = plan.store.claim_path("release", "dataset", u.fingerprint)
+    lease = plan.store.root / ".leases" / f"{h.run_id}.json"
+    lease.parent.mkdir(parents=True, exist_ok=True)
+    lease.write_text(json.dumps(h.to_json()))
+    claim = plan.store.claim_path("dataset")
     claim.parent.mkdir(parents=True, exist_ok=True)
-    claim.write_text(json.dumps({"pid": int(dead), "host": os.uname().nodename, "since": 0}))
+    claim.write_text(json.dumps(h.to_json()))
     assert run_plan(plan, progress=False).ok
     assert not leftover.exists() and not claim.exists()
     assert verify_release(rel).ok

@@ -215,7 +215,7 @@ def test_an_annotation_naming_an_entity_without_masks_is_a_named_error(demo_copy
     assert [f.stage for f in report.failures] == ["masks"] and "'spoon'" in report.failures[0].message
     # and pool itself refuses an annotation naming an entity outside the masks' table
     from focal_prep.stages.pool import scope_bits
-    from focal_prep.stages.common import read_annotation
+    from focal_prep.stages.annotation_files import read_annotation
     from focal_prep.errors import DataError
 
     ann = read_annotation(_cache_dir(cfg, "annotate", 0))

@@ -75,7 +75,7 @@ def test_failed_and_killed_units_are_retried(ray_cluster, demo_release, demo_src
     plan = build_plan(cfg, stage="motion")
     swap = {"ingest": "tests.ray_stages:FlakyIngest", "motion": "tests.ray_stages:CrashingMotion"}
     plan.specs = [s.model_copy(update={"impl": swap[s.name]}) if s.name in swap else s for s in plan.specs]
-    report = run_plan(plan, RayExecutor(max_retries=1), progress=False)
+    report = run_plan(plan, RayExecutor(), progress=False, max_retries=1, retry_backoff_s=0.05)
 
     # episode 0: ingest raised once, motion's worker died mid-unit; both retried and done
     ok = {(r.stage, r.unit) for r in report.results if r.status == "ok"}
@@ -91,7 +91,7 @@ def test_failed_and_killed_units_are_retried(ray_cluster, demo_release, demo_src
     # episode 1: ingest fails on every attempt -> reported with the reason, downstream blocked
     [failed] = report.failures
     assert (failed.stage, failed.unit) == ("ingest", "ep_000001")
-    assert "RuntimeError: flaky ingest, attempt 2" in failed.message and "gave up after 2 attempts" in failed.message
+    assert "TransientError: flaky ingest, attempt 2" in failed.message and "gave up after 2 attempts" in failed.message
     assert {(s, u) for s, u, _ in report.blocked} == {("masks", "ep_000001"), ("motion", "ep_000001")}  # motion needs no annotation
 
 

@@ -3,14 +3,11 @@ first tests did not cover."""
 
 from __future__ import annotations
 
-import gc
 import time
-from dataclasses import replace
 
 from focal_prep.config import load_run_config
 from focal_prep.engine import build_plan, run_plan
 from focal_prep.engine.executors import LocalProcessExecutor
-from focal_prep.engine.runner import RunReport, _task
 
 EXCLUDING = {"geometry": "tests.review_stages:ExcludingGeometry", "motion": "tests.review_stages:ExcludingMotion"}
 
@@ -34,49 +31,15 @@ def test_excluded_reason_does_not_depend_on_which_unit_ends_last(demo_copy):
     assert "geometry: bad frame" in first.excluded[0], first.excluded
 
 
-def _poll_all(ex, n, timeout=60.0):
-    out, deadline = [], time.monotonic() + timeout
-    while len(out) < n and time.monotonic() < deadline:
-        out += ex.poll(1.0)
-    return out
-
-
-def test_a_retried_unit_leaves_no_attempt_count_for_a_later_unit(demo_copy):
-    """LocalProcessExecutor counts worker deaths per task. A later task that Python allocates
-    where a finished, retried one was must start at attempt 1 and get its retry too."""
+def test_each_unit_whose_worker_died_gets_its_own_retry(demo_copy):
+    """Worker deaths are counted per unit by the runner (they used to be counted per task
+    object by the executor, and a later task at a freed task's address inherited its count):
+    every episode's first attempt kills its worker, and each one is retried once."""
     cfg = load_run_config(demo_copy())
     plan = _swap(build_plan(cfg, until="ingest"), {"ingest": "tests.review_stages:DyingOnceIngest"})
-    spec = plan.spec("ingest")
-    u0, u1 = plan.units["ingest"]
-    store = plan.store
-
-    def task(u):
-        return _task(plan, spec, u, store.unit_dir("ingest", u.unit, u.fingerprint), plan.episode_info, {}, {}, RunReport())
-
-    ex = LocalProcessExecutor(1)
-    ex.start([spec])
-    try:
-        a = task(u0)
-        stale = id(a)
-        ex.submit(a)
-        [r0] = _poll_all(ex, 1)
-        assert r0.status == "ok", r0.message  # died once, retried in a fresh worker
-        template = task(u1)
-        del a
-        gc.collect()
-        keep = []
-        for _ in range(200_000):  # a new task object at the finished one's address
-            b = replace(template)
-            if id(b) == stale:
-                break
-            keep.append(b)
-        else:
-            raise AssertionError("CPython did not reuse the address (test cannot set up its case)")
-        ex.submit(b)
-        [r1] = _poll_all(ex, 1)
-        assert r1.status == "ok", r1.message  # its own first death is retried as well
-    finally:
-        ex.abort()
+    report = run_plan(plan, LocalProcessExecutor(1), progress=False, retry_backoff_s=0.05)
+    assert report.ok, report.describe()
+    assert report.retried == {"ingest": 2} and sorted(r.unit for r in report.results) == ["ep_000000", "ep_000001"]
 
 
 def test_a_fully_cached_rerun_on_ray_needs_no_cluster(demo_copy, monkeypatch):

@@ -134,6 +134,37 @@ class GripperEventsAnnotatorParams(AnnotateCommon, GripperEventsParams):
     annotator: Literal["gripper-events"] = "gripper-events"
 
 
+# --- sim-events annotator (issue 26): simulator contacts and joints -> subtask boundaries
+class SimEventsAnnotatorParams(AnnotateCommon):
+    """focal_prep/annotators/sim_events.py; the rules are in docs/annotations.md. The raw-state
+    fields left unset are taken from ``stages.masks`` when that is a ``replay`` source."""
+
+    annotator: Literal["sim-events"] = "sim-events"
+    format: Literal["robomimic-hdf5", "robocasa-extras"] | None = Field(None, description="Layout of the recorded states (docs/replay.md); default: stages.masks.format.")
+    path: Path | None = Field(None, description="The HDF5 file or the folder holding extras/; default: stages.masks.path.")
+    entities: dict[str, list[str]] | None = Field(None, description="Entity -> body-name prefixes (with their subtrees); default: stages.masks.entities.")
+    asset_paths: list[str] | None = Field(None, description="Folders searched for meshes the XML names; default: stages.masks.asset_paths.")
+    episode_map: Literal["index", "actions"] | None = Field(None, description="index: episode i is the i-th raw demo (checked against the raw actions when both have them); actions: matched by actions. Default: stages.masks.episode_map, else index.")
+    actions_key: str = Field("actions", description="The dataset's action column compared with the raw actions.")
+    match_threshold: float = Field(1e-4, ge=0, description="Mean |action difference| under which a raw demo is the episode's.")
+    offset: int = Field(0, description="Dataset frame t shows recorded state t + offset.")
+    fingers: list[list[str]] = Field(
+        default_factory=lambda: [["leftfinger", "finger_joint1_tip"], ["rightfinger", "finger_joint2_tip"]], min_length=2, max_length=2,
+        description="Per finger, substrings of its body names (robosuite and LIBERO Panda grippers by default).")
+    gripper: list[str] = Field(default_factory=lambda: ["gripper"], min_length=1, description="Substrings of the gripper's body names (touching it does not support an object).")
+    lift_height_m: float = Field(0.002, ge=0, description="grasp(x) of a movable x: x has risen this far above where it was when both fingers first touched it.")
+    min_frames: int = Field(2, ge=1, description="A contact or relation must hold (or stop) this many frames to count: shorter flickers are ignored.")
+    open_fraction: float = Field(0.6, gt=0, le=1, description="An articulation is open past this fraction of its joint range away from its model (closed) position.")
+    close_fraction: float = Field(0.05, ge=0, lt=1, description="... and closed within this fraction of it.")
+    approach_tolerance_m: float = Field(5e-4, ge=0, description="approach(x): how much the gripper-to-x distance may grow in a frame and still count as approaching.")
+
+    @model_validator(mode="after")
+    def _fractions(self) -> "SimEventsAnnotatorParams":
+        if self.close_fraction >= self.open_fraction:
+            raise ValueError(f"close_fraction {self.close_fraction} must be below open_fraction {self.open_fraction}")
+        return self
+
+
 # --- vlm annotator (issue 13) ------------------------------------------------------------
 class VLMSamplingParams(Strict):
     """Decoding parameters: part of the model identity and of every cache key."""
@@ -191,6 +222,7 @@ ANNOTATORS = Registry("annotator", "annotator", {
     "manual": Backend(ManualAnnotatorParams, "focal_prep.annotators.manual:ManualAnnotator"),
     "gripper-events": Backend(GripperEventsAnnotatorParams, "focal_prep.annotators.gripper_events:GripperEventsAnnotator"),
     "vlm": Backend(VLMAnnotatorParams, "focal_prep.annotators.vlm:VLMAnnotator", extra="vlm", needs=lambda p: VLM_BACKEND_MODULES[p.backend]),
+    "sim-events": Backend(SimEventsAnnotatorParams, "focal_prep.annotators.sim_events:SimEventsAnnotator", extra="replay", needs=("mujoco", "h5py")),
 }, default="manual", legacy_blocks={"manual": "manual", "gripper_events": "gripper-events", "vlm": "vlm"})
 AnnotateParams = ANNOTATORS.field_type()
 
@@ -439,9 +471,39 @@ class RunConfig(FileConfig):
 # ----------------------------------------------------------------------------- task manifest
 
 
+# `starts_when` events of the sim-events annotator (focal_prep/annotators/sim_events.py, docs/annotations.md)
+EVENT_ARITY = {"grasp": 1, "release": 1, "approach": 1, "open": 1, "close": 1, "on": 2, "in": 2}
+_EVENT_RE = re.compile(r"^\s*([a-z]+)\s*\(\s*([^()]*?)\s*\)\s*$")
+
+
+def parse_event(text: str) -> tuple[str, tuple[str, ...]]:
+    """``"on(red_cube, green_cube)"`` -> ``("on", ("red_cube", "green_cube"))``; a ValueError
+    says what is wrong (unknown kind, wrong number of arguments)."""
+    m = _EVENT_RE.match(text)
+    if not m:
+        raise ValueError(f"{text!r} is not an event like grasp(red_cube) or on(red_cube, green_cube)")
+    kind, args = m.group(1), tuple(a.strip() for a in m.group(2).split(",")) if m.group(2).strip() else ()
+    if kind not in EVENT_ARITY:
+        raise ValueError(f"{text!r}: unknown event {kind!r} (one of: {', '.join(sorted(EVENT_ARITY))})")
+    if len(args) != EVENT_ARITY[kind] or not all(args):
+        raise ValueError(f"{text!r}: {kind} takes {EVENT_ARITY[kind]} entit{'y' if EVENT_ARITY[kind] == 1 else 'ies'}")
+    return kind, args
+
+
 class SubtaskSpec(Strict):
     description: str = Field(min_length=1, description="Manual description; the language-loss target, verbatim.")
     entities: list[str] = Field(min_length=1)
+    # left out of dumps when unset, so manifests (and their hashes in fingerprints) without it stay as they were
+    starts_when: str | None = Field(None, exclude_if=lambda v: v is None, description=(
+        "sim-events: the simulator event that starts this subtask, e.g. grasp(red_cube), release(x), approach(x), "
+        "on(a, b), in(a, b), open(x), close(x)"))
+
+    @field_validator("starts_when")
+    @classmethod
+    def _event(cls, v: str | None) -> str | None:
+        if v is not None:
+            parse_event(v)
+        return v
 
 
 class TaskSpec(Strict):
@@ -469,6 +531,12 @@ class TaskSpec(Strict):
             unknown = [e for e in st.entities if e not in known]
             if unknown:
                 raise ValueError(f"subtasks[{i}] names entities {unknown} that the task does not list {sorted(known)}")
+            if st.starts_when is not None:
+                if i == 0:
+                    raise ValueError("subtasks[0].starts_when: the first subtask starts at frame 0; an event can start only a later one")
+                unknown = [e for e in parse_event(st.starts_when)[1] if e not in known]
+                if unknown:
+                    raise ValueError(f"subtasks[{i}].starts_when names entities {unknown} that the task does not list {sorted(known)}")
         stray = sorted(set(self.phrases) - known)
         if stray:
             raise ValueError(f"phrases name entities {stray} that the task does not list {sorted(known)}")

@@ -1,5 +1,5 @@
-"""Command line: ``focal-prep run | status | plan | verify | audit | inspect | review | manifest |
-export | convert | demo``.
+"""Command line: ``focal-prep run | status | plan | verify | audit | inspect | review | eval |
+manifest | export | convert | demo``.
 
 Heavy imports (lerobot, torch, rerun) happen inside the commands that need them, so that
 ``focal-prep --help`` answers at once.
@@ -197,6 +197,12 @@ def cmd_review(args: argparse.Namespace) -> int:
     return review_command(args)
 
 
+def cmd_eval(args: argparse.Namespace) -> int:
+    from .eval import commands
+
+    return commands.annotations_command(args) if args.eval_command == "annotations" else commands.masks_command(args)
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from .errors import ConfigError
 
@@ -321,6 +327,24 @@ def build_parser() -> argparse.ArgumentParser:
     rv.add_argument("--tolerance", type=int, default=3, help="QA: frames counted as agreeing")
     rv.add_argument("--json", action="store_true")
     rv.set_defaults(func=cmd_review)
+
+    ev = sub.add_parser("eval", help="how right are the labels: annotations against ground truth or another run, masks against reference masks")
+    esub = ev.add_subparsers(dest="eval_command", required=True)
+    ea = esub.add_parser("annotations", help="subtask boundaries and texts of a run's annotate cache against ground truth (--ground-truth) or another run (--against)")
+    ea.add_argument("config")
+    src = ea.add_mutually_exclusive_group(required=True)
+    src.add_argument("--ground-truth", help="manual annotation file (docs/annotations.md), e.g. demo/robosuite/ground_truth.json")
+    src.add_argument("--against", metavar="CONFIG2", help="another run config whose annotate cache is the reference")
+    em = esub.add_parser("masks", help="entity masks of a run's masks cache against another run's (--reference)")
+    em.add_argument("config")
+    em.add_argument("--reference", required=True, metavar="CONFIG2", help="run config whose masks cache is the reference (e.g. simulator masks)")
+    em.add_argument("--min-iou", type=float, default=0.5, help="IoU from which a track covers a reference entity (identity)")
+    em.add_argument("--bad-iou", type=float, default=0.5, help="a track with a lower mean IoU is bad (scores the QA flags)")
+    for e in (ea, em):
+        e.add_argument("--episodes", help="episode indices, e.g. '0,2-4'")
+        e.add_argument("--json", action="store_true", help="the full result as JSON")
+        e.add_argument("--report", metavar="DIR", help="write an offline HTML report (PNG plots, needs the report extra) into DIR")
+    ev.set_defaults(func=cmd_eval)
 
     d = sub.add_parser("demo", help="generate a demo dataset: robosuite (simulator, needs the sim extra) or synthetic (drawn, for tests)")
     d.add_argument("out")

@@ -2,12 +2,14 @@
 
 (1) Synthetic-detection benchmark (no models): ground-truth masks of the robosuite demo's
     sidecar (4 episodes x 2 views, 3 cubes, 128 px), with a 12-frame full occlusion of the
-    green cube at T/3 and the red/green labels swapped by the detector over 25 frames at T/2.
-    Detector and SAM 2 are *simulated* (focal_prep/masks/synthetic.py documents how: noisy
-    boxes, 10 % misses; propagation drifts 0.2 px/frame and a track invisible for more than
-    5 frames latches onto the nearest other object); run again without drift to isolate
-    identity errors from drift. Compared: first-frame-only prompting
-    (the public Grounded-SAM-2 demos) vs keyframe re-detection every 10 frames + association.
+    green cube at T/3, under four detector failure modes: the red/green labels swapped over
+    25 frames at T/2; 35 % missed detections; 1.5 false positives per keyframe; red and blue
+    cube given one label ("cube": look-alikes). Detector and SAM 2 are *simulated*
+    (focal_prep/masks/synthetic.py documents how: noisy boxes, misses; propagation drifts by
+    0, 0.2 or 0.5 px/frame and a track invisible for more than 5 frames latches onto the
+    nearest other object). Compared: first-frame-only prompting (the public Grounded-SAM-2
+    demos) vs keyframe re-detection every 10 frames + association, scored with the functions
+    of ``focal-prep eval masks``.
 (2) Tiny random-weight GroundingDINO + SAM 2 video on CPU, 640x480 random frames, 3 entities:
     frames/s and peak RSS (sampled every 20 ms while tracking, each run in its own process) of
     the windowed path (one SAM 2 session per keyframe window) for a 300-frame episode, and for a
@@ -36,40 +38,61 @@ sys.path.insert(0, str(ROOT))
 
 from focal_prep.atomic import load_npz  # noqa: E402
 from focal_prep.masks.synthetic import SimulatedDetector, SimulatedPropagator, occlude  # noqa: E402
-from focal_prep.masks.tracking import QAParams, episode_track_qa, identity_metrics, keyframes_for, track_episode  # noqa: E402
+from focal_prep.eval.masks import episode_mask_metrics, iou_per_frame, summarize_masks  # noqa: E402
+from focal_prep.masks.tracking import QAParams, episode_track_qa, keyframes_for, track_episode  # noqa: E402
 
 PHRASES = ["red cube", "green cube", "blue cube"]
+ENTITIES = ["red_cube", "green_cube", "blue_cube"]
+DRIFTS = (0.0, 0.2, 0.5)
+MODES = {"first-frame": None, "keyframes+association": 10}
 
 
-def synthetic_benchmark(drift_px_per_frame: float = 0.2) -> dict:
+def scenarios(t: int) -> dict[str, dict]:
+    """Detector failure modes, each on top of the 12-frame occlusion of the green cube at T/3."""
+    return {
+        "label swap": {"swap_pair": (0, 1), "swap_frames": (t // 2, t // 2 + 25)},
+        "missed detections": {"miss_rate": 0.35},
+        "false positives": {"false_positives": 1.5},
+        "look-alikes": {"lookalike_label": {0: "cube", 2: "cube"}},  # red and blue: one label
+    }
+
+
+def run_case(truth: list[np.ndarray], ep: int, mode: str, drift: float, det_kwargs: dict):
+    t = truth[0].shape[0]
+    ks = [0] if MODES[mode] is None else keyframes_for(t, MODES[mode])
+    det = SimulatedDetector(truth, PHRASES, seed=ep, **det_kwargs)
+    return track_episode(t, truth[0].shape[1:], PHRASES, ks, det, SimulatedPropagator(truth, seed=ep, drift_px_per_frame=drift))
+
+
+def synthetic_benchmark(drift_px_per_frame: float = 0.2, only: str | None = None) -> dict:
+    """Per mode: ``eval masks`` figures (focal_prep.eval.masks, the functions the command uses)
+    over every scenario, episode and view, plus per scenario."""
     meta = json.loads((ROOT / "demo/robosuite/sidecar/meta.json").read_text())
-    rows = {"first-frame": [], "keyframes+association": []}
-    for ep in map(int, meta["episodes"]):
-        z = load_npz(ROOT / f"demo/robosuite/sidecar/episode_{ep:06d}.npz")
-        for view in meta["views"]:
-            seg = z[f"seg|{view}"]
-            t = seg.shape[0]
-            truth = [seg == i + 1 for i in range(3)]
-            occlude(truth, 1, t // 3, 12)
-            for name, ks in [("first-frame", [0]), ("keyframes+association", keyframes_for(t, 10))]:
-                det = SimulatedDetector(truth, PHRASES, seed=ep, swap_pair=(0, 1), swap_frames=(t // 2, t // 2 + 25))
-                res = track_episode(t, seg.shape[1:], PHRASES, ks, det, SimulatedPropagator(truth, seed=ep, drift_px_per_frame=drift_px_per_frame))
-                m = identity_metrics(res.masks, truth)
-                qa = episode_track_qa(res, PHRASES, QAParams())
-                m["flagged_tracks"] = sum(bool(q["flags"]) for q in qa.values())
-                m["frames"] = t
-                rows[name].append(m)
-    out = {}
-    for name, ms in rows.items():
-        w = np.array([m["frames"] for m in ms], float)
-        out[name] = {
-            "runs": len(ms),
-            "id_switches": int(sum(m["id_switches"] for m in ms)),
-            "wrong_identity_frames": int(sum(m["wrong_identity_frames"] for m in ms)),
-            "mean_iou": float(np.average([m["mean_iou"] for m in ms], weights=w)),
-            "correct_identity_rate": float(np.average([m["correct_identity_rate"] for m in ms], weights=w)),
-            "flagged_tracks": int(sum(m["flagged_tracks"] for m in ms)),
-        }
+    out: dict = {}
+    for mode in MODES:
+        per, series, by_scen = {}, {}, {}
+        for ep in map(int, meta["episodes"]):
+            z = load_npz(ROOT / f"demo/robosuite/sidecar/episode_{ep:06d}.npz")
+            for view in meta["views"]:
+                seg = z[f"seg|{view}"]
+                t = seg.shape[0]
+                for scen, kw in scenarios(t).items():
+                    if only and scen != only:
+                        continue
+                    truth = [seg == i + 1 for i in range(3)]
+                    occlude(truth, 1, t // 3, 12)
+                    res = run_case(truth, ep, mode, drift_px_per_frame, kw)
+                    qa = episode_track_qa(res, ENTITIES, QAParams())
+                    pred = {(view, e): res.masks[i] for i, e in enumerate(ENTITIES)}
+                    ref = {(view, e): truth[i] for i, e in enumerate(ENTITIES)}
+                    flags = {(view, e): qa[e]["flags"] for e in ENTITIES}
+                    key = (scen, ep, view)
+                    per[key] = episode_mask_metrics(pred, ref, [view], ENTITIES, flags)
+                    for k, v in pred.items():
+                        iou = iou_per_frame(v, ref[k])
+                        series.setdefault(f"{k[0]}/{k[1]}", []).append(iou[~np.isnan(iou)])
+                    by_scen.setdefault(scen, {})[key] = per[key]
+        out[mode] = {"all": summarize_masks(per, series), **{s: summarize_masks(d) for s, d in by_scen.items()}}
     return out
 
 
@@ -152,15 +175,18 @@ def main() -> None:
     a = ap.parse_args()
     if a.child:
         return _model_run(a.child, a.frames, a.models, a.interval)
-    print("(1) synthetic detections, robosuite demo truth (4 episodes x 2 views)")
-    for drift in (0.2, 0.0):
+    print("(1) simulated detections on the robosuite demo's true masks (4 episodes x 2 views x 4 scenarios, green cube hidden 12 frames at T/3);")
+    print("    scored as `focal-prep eval masks` scores (focal_prep/eval/masks.py)")
+    for drift in DRIFTS:
         syn = synthetic_benchmark(drift)
         print(f"  propagation drift {drift} px/frame")
-        for name, r in syn.items():
-            print(f"    {name:24s} id_switches={r['id_switches']:3d} wrong_identity_frames={r['wrong_identity_frames']:4d} "
-                  f"mean_iou={r['mean_iou']:.3f} correct_identity_rate={r['correct_identity_rate']:.3f} flagged_tracks={r['flagged_tracks']}")
-        b, k = syn["first-frame"], syn["keyframes+association"]
-        print(f"    mean IoU ratio keyframes/first-frame: {k['mean_iou'] / max(b['mean_iou'], 1e-9):.2f}x")
+        for scen in ["all", *scenarios(100)]:
+            for name, r in syn.items():
+                t, q = r[scen]["total"], r[scen]["qa_flags"]
+                print(f"    {scen:18s} {name:22s} id_switches={t['id_switches']:3d} wrong_identity_frames={t['wrong_identity_frames']:4d} "
+                      f"mean_iou={t['mean_iou']:.3f}" + (f" p5_iou={t['p5_iou']:.3f} QA precision={q['precision'] or 0:.2f} recall={q['recall'] or 0:.2f}" if scen == "all" else ""))
+        b, k = syn["first-frame"]["all"]["total"], syn["keyframes+association"]["all"]["total"]
+        print(f"    identity switches keyframes/first-frame: {k['id_switches']}/{b['id_switches']}; mean IoU ratio {k['mean_iou'] / max(b['mean_iou'], 1e-9):.2f}x")
     if a.skip_models:
         return
     print(f"(2) tiny GroundingDINO + SAM 2 video, CPU, 640x480, 3 entities, keyframe_interval={a.interval}")

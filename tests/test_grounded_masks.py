@@ -16,8 +16,9 @@ from focal_prep.config import GroundedSam2Params, MasksParams, TaskSpec
 from focal_prep.errors import ConfigError, DataError
 from focal_prep.masks import EpisodeMasks
 from focal_prep.masks.synthetic import SimulatedDetector, SimulatedPropagator, occlude
+from focal_prep.eval.masks import identity_metrics
 from focal_prep.masks.tracking import (
-    AssociationParams, Detection, QAParams, associate, episode_track_qa, identity_metrics, keyframes_for, track_episode, track_qa,
+    AssociationParams, Detection, QAParams, associate, episode_track_qa, keyframes_for, track_episode, track_qa,
 )
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -8,7 +8,9 @@ users report for the first-frame-only Grounded-SAM-2 demos:
   coordinate with Gaussian noise ``box_noise_px``), score uniform in [0.45, 0.95], label = the
   entity's phrase; a visible entity is missed with probability ``miss_rate``; within
   ``swap_frames`` the labels of the ``swap_pair`` are exchanged (the detector confuses two
-  objects). Entities smaller than ``min_area_px`` are not detected.
+  objects). Entities smaller than ``min_area_px`` are not detected. ``false_positives``: spurious
+  boxes (Poisson count per call, random place and size, a random entity's phrase as label);
+  ``lookalike_label``: entities the detector cannot tell apart get one label (e.g. "cube").
 * ``SimulatedPropagator``: a prompt (box or mask) binds to the truth object it overlaps most at
   the anchor frame (nothing when it overlaps none). Propagating, the mask is that object's truth
   mask shifted by a drift that grows by ``drift_px_per_frame`` per frame since the prompt
@@ -45,6 +47,8 @@ class SimulatedDetector:
     min_area_px: int = 4
     swap_pair: tuple[int, int] | None = None
     swap_frames: tuple[int, int] = (0, 0)  # [start, end)
+    false_positives: float = 0.0  # expected spurious boxes per call (Poisson), labelled as a random entity
+    lookalike_label: dict[int, str] | None = None  # entity -> the label the detector gives it (two look-alikes: one label)
     calls: int = 0
 
     def __call__(self, frame: int) -> list[Detection]:
@@ -60,7 +64,15 @@ class SimulatedDetector:
             label = self.phrases[e]
             if self.swap_pair and e in self.swap_pair and self.swap_frames[0] <= frame < self.swap_frames[1]:
                 label = self.phrases[self.swap_pair[1] if e == self.swap_pair[0] else self.swap_pair[0]]
+            if self.lookalike_label and e in self.lookalike_label:
+                label = self.lookalike_label[e]
             out.append(Detection(noisy, float(0.45 + 0.5 * u[1]), label))
+        h, w = self.truth[0].shape[1:]
+        for _ in range(rng.poisson(self.false_positives) if self.false_positives else 0):
+            bw, bh = rng.uniform(0.08, 0.25, 2) * (w, h)
+            x0, y0 = rng.uniform(0, w - bw), rng.uniform(0, h - bh)
+            out.append(Detection((float(x0), float(y0), float(x0 + bw), float(y0 + bh)), float(rng.uniform(0.45, 0.7)),
+                                 self.phrases[int(rng.integers(len(self.phrases)))]))
         return out
 
 

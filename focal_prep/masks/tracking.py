@@ -75,6 +75,9 @@ class AssociationParams:
     duplicate_iou: float = 0.5
     overlap_weight: float = 1.0  # intersection-over-smaller-box counts this much toward the gate
     last_seen_weight: float = 1.0  # re-acquisition: IoU with the box where the track was last seen
+    min_mask_coverage: float = 0.5  # a detection corrects a visible track only if its box holds this share of the propagated mask
+    jump_overlap: float = 0.1  # a mask that reappears (or moves) overlapping its last box by less than this jumped objects
+    hysteresis: int = 2  # keyframes in a row a label-only re-acquisition must be seen at the same place
 
 
 @dataclass(frozen=True)
@@ -150,16 +153,31 @@ class Match:
     switch: bool  # the detection's label fits another track's phrase better
 
 
+def mask_in_box(mask: np.ndarray, box: Box) -> float:
+    """Share of a mask's pixels inside a box (how much of the tracked object a detection holds)."""
+    total = mask.sum()
+    if not total:
+        return 0.0
+    h, w = mask.shape
+    x0, y0 = max(0, int(np.floor(box[0]))), max(0, int(np.floor(box[1])))
+    x1, y1 = min(w, int(np.ceil(box[2]))), min(h, int(np.ceil(box[3])))
+    return float(mask[y0:y1, x0:x1].sum() / total) if x1 > x0 and y1 > y0 else 0.0
+
+
 def associate(detections: Sequence[Detection], track_boxes: Sequence[Box | None], phrases: Sequence[str], params: AssociationParams,
-              last_boxes: Sequence[Box | None] | None = None) -> list[Match]:
+              last_boxes: Sequence[Box | None] | None = None, track_masks: Sequence[np.ndarray] | None = None) -> list[Match]:
     """One-to-one matching of detections to tracks (see the module docstring for the rules).
-    ``last_boxes``: where each lost track was last seen (objects rarely move far while hidden)."""
+    ``last_boxes``: where each lost track was last seen (objects rarely move far while hidden);
+    ``track_masks``: the propagated masks, whose pixels a detection must hold to correct a track."""
     nd, nt = len(detections), len(track_boxes)
     if nd == 0 or nt == 0:
         return []
     iou = np.array([[box_iou(d.box, tb) for tb in track_boxes] for d in detections])
     ov = np.array([[box_overlap(d.box, tb) for tb in track_boxes] for d in detections])
     near = np.maximum(iou, params.overlap_weight * ov)  # gate: IoU, or a box mostly inside the other
+    if track_masks is not None:  # mask gating: the detection holds most of the propagated mask
+        cover = np.array([[mask_in_box(m, d.box) if tb is not None else 0.0 for m, tb in zip(track_masks, track_boxes)] for d in detections])
+        near = np.where(cover >= params.min_mask_coverage, near, 0.0)
     lab = np.array([[label_similarity(d.label, p) for p in phrases] for d in detections])
     visible = np.array([tb is not None for tb in track_boxes])
     # a detection on a visible track is that track's: it never re-acquires a lost one
@@ -167,7 +185,9 @@ def associate(detections: Sequence[Detection], track_boxes: Sequence[Box | None]
     last = np.zeros((nd, nt))
     if last_boxes is not None:
         last = np.array([[box_iou(d.box, lb) for lb in last_boxes] for d in detections])
-    reacquire = ((lab >= params.min_label_similarity) | (last >= params.min_iou)) & ~on_visible[:, None]
+    # by place only when the label fits no other track better (a detection labelled as another entity never takes a lost track)
+    other_best = np.array([[max((lab[d, o] for o in range(nt) if o != t), default=0.0) for t in range(nt)] for d in range(nd)])
+    reacquire = ((lab >= params.min_label_similarity) | ((last >= params.min_iou) & (other_best <= lab))) & ~on_visible[:, None]
     allowed = np.where(visible[None, :], near >= params.min_iou, reacquire)
     score = np.where(visible[None, :], iou + params.label_weight * lab, params.label_weight * lab + params.last_seen_weight * last)
     score = np.where(allowed, score, -1.0)
@@ -239,6 +259,26 @@ def keyframes_for(n_frames: int, interval: int, extra: Sequence[int] = ()) -> li
     return sorted(ks)
 
 
+def jump_frame(track: np.ndarray, others: Sequence[np.ndarray], start: int, end: int, params: AssociationParams) -> int | None:
+    """The first frame in start..end where a track's mask moved to another object: it reappeared
+    after a gap, or moved, to a place that does not overlap its last box (by ``jump_overlap``),
+    or it reappeared on another track's mask (by ``duplicate_iou``). That is the propagator
+    latching onto another object (SAM 2 does when its target stays hidden); from there on the
+    mask is no evidence of the track's identity. None: it stayed on one object."""
+    last, gap = None, False
+    for f in range(start, end + 1):
+        b = box_of(track[f])
+        if b is None:
+            gap = last is not None
+            continue
+        if last is not None and box_overlap(b, last) < params.jump_overlap:
+            return f
+        if gap and any(o[f].any() and overlap_fraction(track[f], o[f]) >= params.duplicate_iou for o in others):
+            return f
+        last, gap = b, False
+    return None
+
+
 def track_episode(
     n_frames: int,
     shape: tuple[int, int],
@@ -256,25 +296,50 @@ def track_episode(
     masks = [np.zeros((n_frames, h, w), bool) for _ in range(nt)]
     ks = sorted(set(keyframes) | {0})
     res = TrackResult(masks, keyframes=ks)
-    ever_seen = [False] * nt
     confirmed: list[Box | None] = [None] * nt  # box of each track's last matched detection
+    pending: list[tuple[Box, int] | None] = [None] * nt  # label-only re-acquisition seen at the last keyframes: (box, times)
     for i, k in enumerate(ks):
         end = ks[i + 1] if i + 1 < len(ks) else n_frames - 1
         predicted = [box_of(masks[t][k]) if i > 0 else None for t in range(nt)]
+        if i > 0:  # the propagated mask is the identity's evidence only while it stayed on one object
+            for t in range(nt):
+                others = [masks[o] for o in range(nt) if o != t]
+                f = jump_frame(masks[t], others, ks[i - 1], k, params) if predicted[t] is not None else None
+                if f is not None:  # the frames after the jump show another object: they are cleared, the track is lost
+                    masks[t][f : k + 1] = False
+                    predicted[t] = None
+                    res.events.append(KeyframeEvent(k, t, "switch"))
         dets = detect(k)
         for t in drop_duplicates([masks[t][k] for t in range(nt)], predicted, dets, phrases, params):
             predicted[t] = None
             res.events.append(KeyframeEvent(k, t, "switch"))
         last_seen = [confirmed[t] if predicted[t] is None else None for t in range(nt)]
-        matches = associate(dets, predicted, phrases, params, last_seen)
+        matches = associate(dets, predicted, phrases, params, last_seen, [masks[t][k] for t in range(nt)])
         prompts: dict[int, Prompt] = {}
         matched = {m.track: m for m in matches}
         for t in range(nt):
             m = matched.get(t)
+            if m is not None and predicted[t] is None and i > 0:
+                d = dets[m.detection]
+                by_place = last_seen[t] is not None and box_iou(d.box, last_seen[t]) >= params.min_iou
+                if not by_place:  # hysteresis: a re-acquisition by label alone must be seen again at the same place
+                    seen = pending[t][1] + 1 if pending[t] is not None and box_iou(pending[t][0], d.box) >= params.min_iou else 1
+                    pending[t] = (d.box, seen)
+                    if seen < params.hysteresis:
+                        m = None
+            if m is None and not (t in matched and pending[t] is not None):
+                pending[t] = None
+            if m is not None and m.switch and predicted[t] is not None:
+                # the detection sits where the track is, but its label says it is another entity: a
+                # swapped label, or a mask drifted onto a neighbour. Neither is a correction: the track
+                # goes on with its own propagated mask, and the conflict is flagged.
+                res.events.append(KeyframeEvent(k, t, "switch", dets[m.detection].score))
+                m = None
             if m is not None:
                 d = dets[m.detection]
                 prompts[t] = Prompt(box=d.box)
                 confirmed[t] = d.box
+                pending[t] = None
                 kind = "acquired" if predicted[t] is None else "matched"
                 res.events.append(KeyframeEvent(k, t, kind, d.score))
                 if m.switch:
@@ -290,8 +355,6 @@ def track_episode(
                 for t, m in propagate(start, k, back, True).items():
                     empty = ~masks[t][start : k + 1].reshape(k + 1 - start, -1).any(axis=1)
                     masks[t][start : k + 1][empty] = m[empty]
-        for t in prompts:
-            ever_seen[t] = True
         if prompts:
             for t, m in propagate(k, end, prompts, False).items():
                 masks[t][k : end + 1] = m
@@ -348,37 +411,3 @@ def episode_track_qa(result: TrackResult, entities: Sequence[str], params: QAPar
         e: track_qa(result.masks[i], [ev for ev in result.events if ev.track == i], len(result.keyframes), params)
         for i, e in enumerate(entities)
     }
-
-
-# ----------------------------------------------------------------------------- scoring against truth
-
-
-def identity_metrics(pred: Sequence[np.ndarray], truth: Sequence[np.ndarray], min_iou: float = 0.5) -> dict:
-    """Mean IoU of each track against its own entity's truth (over frames where either is not
-    empty), the share of frames where an entity is visible that its own track covers with IoU >=
-    ``min_iou`` (``correct_identity_rate``), and identity switches: per track, the number of times the truth entity it covers
-    best (IoU >= ``min_iou``) changes from one entity to another (MOT-style IDSW)."""
-    n = len(pred)
-    ious, switches, wrong, visible, correct = [], 0, 0, 0, 0
-    for i in range(n):
-        last = None
-        for t in range(pred[i].shape[0]):
-            p = pred[i][t]
-            if p.any() or truth[i][t].any():
-                ious.append(mask_iou(p, truth[i][t]))
-            if truth[i][t].any():
-                visible += 1
-                correct += mask_iou(p, truth[i][t]) >= min_iou
-            if not p.any():
-                continue
-            cover = [mask_iou(p, truth[j][t]) if truth[j][t].any() else 0.0 for j in range(n)]
-            j = int(np.argmax(cover))
-            if cover[j] < min_iou:
-                continue
-            if j != i:
-                wrong += 1
-            if last is not None and j != last:
-                switches += 1
-            last = j
-    return {"mean_iou": float(np.mean(ious)) if ious else 1.0, "id_switches": switches, "wrong_identity_frames": wrong,
-            "correct_identity_rate": correct / visible if visible else 1.0}

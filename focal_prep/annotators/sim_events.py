@@ -9,8 +9,8 @@ body poses and joint positions come per-frame *relations*, and their onsets are 
   and has risen ``lift_height_m`` since the fingers closed on it; an articulated or fixed x,
   which cannot be lifted, counts from the first two-finger touch);
   ``release(x)``: the first frame after a grasp where fewer than two fingers touch x;
-* ``on(a, b)``: a touches b and a's centre is above b's; ``in(a, b)``: a touches b and a's
-  centre lies inside b's bounding box;
+* ``on(a, b)``: a touches b, and a's centre and bottom are above b's; ``in(a, b)``: a touches
+  b, a's centre lies inside b's bounding box and a's box is the smaller;
 * ``open(x)`` / ``close(x)``: x's articulation joint moves past ``open_fraction`` of its range
   away from its model (closed) position / back within ``close_fraction`` of it;
 * ``approach(x)``: the first frame of the last stretch before the gripper's next event with x
@@ -139,6 +139,7 @@ def relations(f: SceneFacts, p: SimEventsAnnotatorParams) -> dict[str, np.ndarra
     """Per-frame truth of every relation, keyed like events (``"on(a, b)"``), debounced."""
     n = p.min_frames
     c = f.center
+    volume = np.prod(f.hi - f.lo, axis=2)  # [T, E]
     out: dict[str, np.ndarray] = {}
     for i, a in enumerate(f.entities):
         out[f"touch2({a})"] = debounce(f.finger_touch[:, i, 0] & f.finger_touch[:, i, 1], n)
@@ -149,8 +150,9 @@ def relations(f: SceneFacts, p: SimEventsAnnotatorParams) -> dict[str, np.ndarra
             if i == j:
                 continue
             touch = f.contact[:, i, j]
-            out[f"on({a}, {b})"] = debounce(touch & (c[:, i, 2] > c[:, j, 2]), n)
-            inside = np.all((c[:, i] >= f.lo[:, j]) & (c[:, i] <= f.hi[:, j]), axis=1)
+            above = (c[:, i, 2] > c[:, j, 2]) & (f.lo[:, i, 2] > f.lo[:, j, 2])
+            out[f"on({a}, {b})"] = debounce(touch & above, n)
+            inside = np.all((c[:, i] >= f.lo[:, j]) & (c[:, i] <= f.hi[:, j]), axis=1) & (volume[:, i] < volume[:, j])
             out[f"in({a}, {b})"] = debounce(touch & inside, n)
     return out
 

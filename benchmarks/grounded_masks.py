@@ -37,9 +37,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from focal_prep.atomic import load_npz  # noqa: E402
-from focal_prep.masks.synthetic import SimulatedDetector, SimulatedPropagator, occlude  # noqa: E402
-from focal_prep.eval.masks import episode_mask_metrics, iou_per_frame, summarize_masks  # noqa: E402
-from focal_prep.masks.tracking import QAParams, episode_track_qa, keyframes_for, track_episode  # noqa: E402
+from focal_prep.masks.synthetic import SimulatedDetector, SimulatedPropagator, detector_scenarios, occlude  # noqa: E402
+from focal_prep.eval.masks import episode_mask_metrics, identity_metrics, iou_per_frame, summarize_masks  # noqa: E402
+from focal_prep.masks.tracking import AssociationParams, QAParams, episode_track_qa, keyframes_for, track_episode  # noqa: E402
 
 PHRASES = ["red cube", "green cube", "blue cube"]
 ENTITIES = ["red_cube", "green_cube", "blue_cube"]
@@ -49,19 +49,15 @@ MODES = {"first-frame": None, "keyframes+association": 10}
 
 def scenarios(t: int) -> dict[str, dict]:
     """Detector failure modes, each on top of the 12-frame occlusion of the green cube at T/3."""
-    return {
-        "label swap": {"swap_pair": (0, 1), "swap_frames": (t // 2, t // 2 + 25)},
-        "missed detections": {"miss_rate": 0.35},
-        "false positives": {"false_positives": 1.5},
-        "look-alikes": {"lookalike_label": {0: "cube", 2: "cube"}},  # red and blue: one label
-    }
+    return detector_scenarios(t)
 
 
 def run_case(truth: list[np.ndarray], ep: int, mode: str, drift: float, det_kwargs: dict):
     t = truth[0].shape[0]
     ks = [0] if MODES[mode] is None else keyframes_for(t, MODES[mode])
     det = SimulatedDetector(truth, PHRASES, seed=ep, **det_kwargs)
-    return track_episode(t, truth[0].shape[1:], PHRASES, ks, det, SimulatedPropagator(truth, seed=ep, drift_px_per_frame=drift))
+    params = AssociationParams() if MODES[mode] is not None else AssociationParams(clear_jumps=False)  # the baseline: propagation alone
+    return track_episode(t, truth[0].shape[1:], PHRASES, ks, det, SimulatedPropagator(truth, seed=ep, drift_px_per_frame=drift), params)
 
 
 def synthetic_benchmark(drift_px_per_frame: float = 0.2, only: str | None = None) -> dict:
@@ -70,7 +66,7 @@ def synthetic_benchmark(drift_px_per_frame: float = 0.2, only: str | None = None
     meta = json.loads((ROOT / "demo/robosuite/sidecar/meta.json").read_text())
     out: dict = {}
     for mode in MODES:
-        per, series, by_scen = {}, {}, {}
+        per, series, by_scen, visible, correct = {}, {}, {}, 0, 0.0
         for ep in map(int, meta["episodes"]):
             z = load_npz(ROOT / f"demo/robosuite/sidecar/episode_{ep:06d}.npz")
             for view in meta["views"]:
@@ -92,7 +88,11 @@ def synthetic_benchmark(drift_px_per_frame: float = 0.2, only: str | None = None
                         iou = iou_per_frame(v, ref[k])
                         series.setdefault(f"{k[0]}/{k[1]}", []).append(iou[~np.isnan(iou)])
                     by_scen.setdefault(scen, {})[key] = per[key]
+                    n_vis = sum(int(m.reshape(t, -1).any(axis=1).sum()) for m in truth)
+                    visible += n_vis
+                    correct += identity_metrics(res.masks, truth)["correct_identity_rate"] * n_vis
         out[mode] = {"all": summarize_masks(per, series), **{s: summarize_masks(d) for s, d in by_scen.items()}}
+        out[mode]["all"]["total"]["correct_identity_rate"] = correct / visible if visible else 1.0
     return out
 
 
@@ -184,7 +184,8 @@ def main() -> None:
             for name, r in syn.items():
                 t, q = r[scen]["total"], r[scen]["qa_flags"]
                 print(f"    {scen:18s} {name:22s} id_switches={t['id_switches']:3d} wrong_identity_frames={t['wrong_identity_frames']:4d} "
-                      f"mean_iou={t['mean_iou']:.3f}" + (f" p5_iou={t['p5_iou']:.3f} QA precision={q['precision'] or 0:.2f} recall={q['recall'] or 0:.2f}" if scen == "all" else ""))
+                      f"mean_iou={t['mean_iou']:.3f}" + (f" correct_identity_rate={t['correct_identity_rate']:.3f} QA precision={q['precision'] or 0:.2f} "
+                                                        f"recall={q['recall'] or 0:.2f}" if scen == "all" else ""))
         b, k = syn["first-frame"]["all"]["total"], syn["keyframes+association"]["all"]["total"]
         print(f"    identity switches keyframes/first-frame: {k['id_switches']}/{b['id_switches']}; mean IoU ratio {k['mean_iou'] / max(b['mean_iou'], 1e-9):.2f}x")
     if a.skip_models:

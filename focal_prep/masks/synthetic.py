@@ -37,6 +37,19 @@ def occlude(truth: list[np.ndarray], entity: int, start: int, length: int) -> No
     truth[entity][start : start + length] = False
 
 
+def detector_scenarios(n_frames: int) -> dict[str, dict]:
+    """The benchmark's detector failure modes for three entities (SimulatedDetector arguments):
+    entities 0 and 1's labels swapped over 25 frames at T/2; 35 % missed detections; 1.5 false
+    positives per call; entities 0 and 2 given one label, "cube" (look-alikes)."""
+    t = n_frames
+    return {
+        "label swap": {"swap_pair": (0, 1), "swap_frames": (t // 2, t // 2 + 25)},
+        "missed detections": {"miss_rate": 0.35},
+        "false positives": {"false_positives": 1.5},
+        "look-alikes": {"lookalike_label": {0: "cube", 2: "cube"}},
+    }
+
+
 @dataclass
 class SimulatedDetector:
     truth: Sequence[np.ndarray]  # per entity bool [T, H, W]

@@ -8,31 +8,39 @@ Tracks are the episode's entities: track ``i`` is entity ``i`` for the whole epi
 entity that is occluded (its mask empty at a keyframe) keeps its track and is *re-acquired* by
 label when a detection of its phrase reappears; it never becomes a new object.
 
-At each keyframe the detections are matched one-to-one to the tracks (Hungarian algorithm on
-a score matrix):
+The propagated mask is the identity's evidence; re-detections at keyframes are corrections of
+it. At each keyframe k > 0, before matching:
 
-* a track that is visible at the keyframe (its propagated mask is not empty) may take a
-  detection whose box overlaps its mask's box by ``min_iou`` or more (IoU, or
-  ``overlap_weight`` x intersection over the smaller box, for partly occluded objects); score = IoU +
-  ``label_weight`` x label similarity. Position wins over label, so a detector that swaps
-  the labels of two nearby objects does not swap the tracks; such a match is a *track switch*
-  candidate and is flagged (the detection's label fits another track better).
-* a track that is lost (empty mask) may take a detection whose label resembles its phrase by
-  ``min_label_similarity`` or more, or that lies where the track was last confirmed by a
-  detection (box IoU ``min_iou``), and that overlaps no visible track (a detection sitting on a visible track is
-  that track's); score = ``label_weight`` x similarity + ``last_seen_weight`` x IoU with the
-  last-seen box, so two lost objects whose labels the detector swaps come back where they hid.
-* two tracks on one object (a lost track that latched onto a neighbour, the commonest
-  Grounded-SAM-2 identity switch): before matching, when two visible tracks' masks overlap by
-  ``duplicate_iou`` or more of the smaller one and a detection lies on them, the track whose
-  phrase fits that detection's label less is dropped (lost, to be re-acquired by label later) and flagged as a
-  track switch.
+* a track whose mask *jumped* over the last window (reappeared after a gap, or moved, to a place
+  that does not overlap its last box, or reappeared on another track's mask: SAM 2 latching onto
+  a neighbour when its target stays hidden) is lost from the jump on: those frames are cleared
+  (``jump_frame``; the last window is checked at the end too);
+* two visible tracks on one object: the one whose phrase fits the label of the detection on
+  them less is dropped (lost) and flagged as a track switch (``drop_duplicates``).
+
+Then the detections are matched one-to-one to the tracks (Hungarian algorithm on a score matrix):
+
+* a visible track may take a detection that overlaps its mask's box by ``min_iou`` (IoU, or
+  ``overlap_weight`` x intersection over the smaller box, for partly occluded objects) *and* holds
+  ``min_mask_coverage`` of its propagated mask's pixels (mask gating), or, when the mask drifted
+  off, a detection whose label fits it best lying inside its box grown by ``grow``; score = IoU +
+  ``label_weight`` x label similarity + ``proximity_weight`` x closeness. A match whose label fits
+  another track better (a swapped label, or a mask drifted onto a neighbour) is no correction:
+  the track goes on with its own propagated mask and is flagged (``switch``), so a label never
+  re-assigns a visible track;
+* only a lost track (empty mask) is re-acquired: by a detection whose label resembles its phrase
+  by ``min_label_similarity``, or that lies where the track was last confirmed (box IoU
+  ``min_iou``) with a label that fits no other track better, and that overlaps no visible track;
+  score = ``label_weight`` x similarity + ``last_seen_weight`` x IoU with the last-seen box.
+  Hysteresis: a re-acquisition by label alone (not where the track was last seen) must be seen at
+  the same place on ``hysteresis`` keyframes in a row, so a lone false positive takes nothing.
 
 A matched track is re-prompted with the detection's box (this corrects propagation drift and
 re-acquires lost objects); an unmatched visible track is re-prompted with its own propagated
 mask (the track continues); an unmatched lost track stays empty until a later keyframe. When
 a track is (re-)acquired at keyframe k > 0, it is also propagated *backward* from k over the
-previous window, filling the frames where it was empty.
+previous window (from the keyframe before its first sighting when hysteresis deferred it),
+filling the frames where it was empty.
 """
 
 from __future__ import annotations
@@ -78,6 +86,9 @@ class AssociationParams:
     min_mask_coverage: float = 0.5  # a detection corrects a visible track only if its box holds this share of the propagated mask
     jump_overlap: float = 0.1  # a mask that reappears (or moves) overlapping its last box by less than this jumped objects
     hysteresis: int = 2  # keyframes in a row a label-only re-acquisition must be seen at the same place
+    clear_jumps: bool = True  # frames after a track's mask jumped to another object are cleared (False: plain propagation)
+    grow: float = 0.5  # a drifted visible track may take a detection of its label inside its box grown by this share of its size each side
+    proximity_weight: float = 0.25
 
 
 @dataclass(frozen=True)
@@ -106,6 +117,13 @@ def box_iou(a: Box | None, b: Box | None) -> float:
     inter = iw * ih
     union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
     return float(inter / union) if union > 0 else 0.0
+
+
+def _grow(b: Box | None, f: float) -> Box | None:
+    if b is None:
+        return None
+    dx, dy = f * (b[2] - b[0]), f * (b[3] - b[1])
+    return (b[0] - dx, b[1] - dy, b[2] + dx, b[3] + dy)
 
 
 def box_overlap(a: Box | None, b: Box | None) -> float:
@@ -175,21 +193,27 @@ def associate(detections: Sequence[Detection], track_boxes: Sequence[Box | None]
     iou = np.array([[box_iou(d.box, tb) for tb in track_boxes] for d in detections])
     ov = np.array([[box_overlap(d.box, tb) for tb in track_boxes] for d in detections])
     near = np.maximum(iou, params.overlap_weight * ov)  # gate: IoU, or a box mostly inside the other
+    lab = np.array([[label_similarity(d.label, p) for p in phrases] for d in detections])
+    visible = np.array([tb is not None for tb in track_boxes])
     if track_masks is not None:  # mask gating: the detection holds most of the propagated mask
         cover = np.array([[mask_in_box(m, d.box) if tb is not None else 0.0 for m, tb in zip(track_masks, track_boxes)] for d in detections])
         near = np.where(cover >= params.min_mask_coverage, near, 0.0)
-    lab = np.array([[label_similarity(d.label, p) for p in phrases] for d in detections])
-    visible = np.array([tb is not None for tb in track_boxes])
     # a detection on a visible track is that track's: it never re-acquires a lost one
     on_visible = (near[:, visible] >= params.min_iou).any(axis=1) if visible.any() else np.zeros(nd, bool)
+    # the label fits this track at least as well as any other
+    other_best = np.array([[max((lab[d, o] for o in range(nt) if o != t), default=0.0) for t in range(nt)] for d in range(nd)])
+    label_ok = (lab >= params.min_label_similarity) & (lab >= other_best)
+    # a drifted track: a detection with its label close by (inside its box grown by ``grow`` of its size each side)
+    grown = np.array([[box_overlap(d.box, _grow(tb, params.grow)) for tb in track_boxes] for d in detections])
+    close = label_ok & (grown >= 0.5)
     last = np.zeros((nd, nt))
     if last_boxes is not None:
         last = np.array([[box_iou(d.box, lb) for lb in last_boxes] for d in detections])
     # by place only when the label fits no other track better (a detection labelled as another entity never takes a lost track)
-    other_best = np.array([[max((lab[d, o] for o in range(nt) if o != t), default=0.0) for t in range(nt)] for d in range(nd)])
     reacquire = ((lab >= params.min_label_similarity) | ((last >= params.min_iou) & (other_best <= lab))) & ~on_visible[:, None]
-    allowed = np.where(visible[None, :], near >= params.min_iou, reacquire)
-    score = np.where(visible[None, :], iou + params.label_weight * lab, params.label_weight * lab + params.last_seen_weight * last)
+    allowed = np.where(visible[None, :], (near >= params.min_iou) | close, reacquire)
+    score = np.where(visible[None, :], iou + params.label_weight * lab + params.proximity_weight * grown,
+                     params.label_weight * lab + params.last_seen_weight * last)
     score = np.where(allowed, score, -1.0)
     rows, cols = _max_assignment(score)
     out = []
@@ -297,11 +321,11 @@ def track_episode(
     ks = sorted(set(keyframes) | {0})
     res = TrackResult(masks, keyframes=ks)
     confirmed: list[Box | None] = [None] * nt  # box of each track's last matched detection
-    pending: list[tuple[Box, int] | None] = [None] * nt  # label-only re-acquisition seen at the last keyframes: (box, times)
+    pending: list[tuple[Box, int, int] | None] = [None] * nt  # deferred label-only re-acquisition: (box, times seen, first keyframe index)
     for i, k in enumerate(ks):
         end = ks[i + 1] if i + 1 < len(ks) else n_frames - 1
         predicted = [box_of(masks[t][k]) if i > 0 else None for t in range(nt)]
-        if i > 0:  # the propagated mask is the identity's evidence only while it stayed on one object
+        if i > 0 and params.clear_jumps:  # the propagated mask is the identity's evidence only while it stayed on one object
             for t in range(nt):
                 others = [masks[o] for o in range(nt) if o != t]
                 f = jump_frame(masks[t], others, ks[i - 1], k, params) if predicted[t] is not None else None
@@ -317,17 +341,23 @@ def track_episode(
         matches = associate(dets, predicted, phrases, params, last_seen, [masks[t][k] for t in range(nt)])
         prompts: dict[int, Prompt] = {}
         matched = {m.track: m for m in matches}
+        back_from: dict[int, int] = {}  # re-acquired track -> index of the keyframe its backward fill starts from
         for t in range(nt):
             m = matched.get(t)
+            deferred = False
             if m is not None and predicted[t] is None and i > 0:
                 d = dets[m.detection]
                 by_place = last_seen[t] is not None and box_iou(d.box, last_seen[t]) >= params.min_iou
+                back_from[t] = i - 1
                 if not by_place:  # hysteresis: a re-acquisition by label alone must be seen again at the same place
-                    seen = pending[t][1] + 1 if pending[t] is not None and box_iou(pending[t][0], d.box) >= params.min_iou else 1
-                    pending[t] = (d.box, seen)
-                    if seen < params.hysteresis:
-                        m = None
-            if m is None and not (t in matched and pending[t] is not None):
+                    prev = pending[t]
+                    again = prev is not None and box_iou(prev[0], d.box) >= params.min_iou
+                    pending[t] = (d.box, prev[1] + 1, prev[2]) if again and prev is not None else (d.box, 1, i)
+                    if pending[t][1] < params.hysteresis:
+                        m, deferred = None, True
+                    else:  # seen since keyframe pending[t][2]: fill back from the one before it
+                        back_from[t] = max(0, pending[t][2] - 1)
+            if not deferred:
                 pending[t] = None
             if m is not None and m.switch and predicted[t] is not None:
                 # the detection sits where the track is, but its label says it is another entity: a
@@ -339,7 +369,6 @@ def track_episode(
                 d = dets[m.detection]
                 prompts[t] = Prompt(box=d.box)
                 confirmed[t] = d.box
-                pending[t] = None
                 kind = "acquired" if predicted[t] is None else "matched"
                 res.events.append(KeyframeEvent(k, t, kind, d.score))
                 if m.switch:
@@ -350,9 +379,9 @@ def track_episode(
                     prompts[t] = Prompt(mask=masks[t][k].copy())
         if backward and i > 0:
             back = {t: Prompt(box=p.box) for t, p in prompts.items() if p.box is not None and predicted[t] is None}
-            if back:
-                start = ks[i - 1]
-                for t, m in propagate(start, k, back, True).items():
+            for j in sorted({back_from.get(t, i - 1) for t in back}):  # one reverse window per start keyframe
+                start = ks[j]
+                for t, m in propagate(start, k, {t: p for t, p in back.items() if back_from.get(t, i - 1) == j}, True).items():
                     empty = ~masks[t][start : k + 1].reshape(k + 1 - start, -1).any(axis=1)
                     masks[t][start : k + 1][empty] = m[empty]
         if prompts:
@@ -361,6 +390,12 @@ def track_episode(
         for t in range(nt):
             if t not in prompts:  # a lost track stays empty over this window
                 masks[t][k : end + 1] = False
+    if ks and params.clear_jumps:  # the last window has no keyframe after it: its jumps are cleared all the same
+        for t in range(nt):
+            f = jump_frame(masks[t], [masks[o] for o in range(nt) if o != t], ks[-1], n_frames - 1, params)
+            if f is not None:
+                masks[t][f:] = False
+                res.events.append(KeyframeEvent(ks[-1], t, "switch"))
     return res
 
 

@@ -247,15 +247,8 @@ def drop_duplicates(track_masks: Sequence[np.ndarray], track_boxes: Sequence[Box
 
 
 def _max_assignment(score: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    try:
-        from scipy.optimize import linear_sum_assignment
-    except ImportError:  # greedy fallback: best pair first (deterministic order)
-        pairs = sorted(((-score[d, t], d, t) for d in range(score.shape[0]) for t in range(score.shape[1])))
-        used_d, used_t, rows, cols = set(), set(), [], []
-        for _, d, t in pairs:
-            if d not in used_d and t not in used_t:
-                used_d.add(d), used_t.add(t), rows.append(d), cols.append(t)
-        return np.array(rows, int), np.array(cols, int)
+    from scipy.optimize import linear_sum_assignment
+
     return linear_sum_assignment(-score)
 
 

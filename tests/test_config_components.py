@@ -61,7 +61,7 @@ def test_field_errors_point_at_the_flat_key_not_the_union_tag(tmp_path):
     msg = config_error(write(tmp_path, {"geometry": {"teacher": {"kind": "vggt", "checkpoint": "m.pt", "seed": 1}}}))
     assert msg.endswith("stages.geometry.teacher.seed: unknown key for geometry teacher 'vggt' (a field of 'patch-stats-reference')")
     msg = config_error(write(tmp_path, {"annotate": {"annotator": "gripper-events", "path": "gt.json"}}))
-    assert msg.endswith("stages.annotate.path: unknown key for annotator 'gripper-events' (a field of 'manual')")
+    assert msg.endswith("stages.annotate.path: unknown key for annotator 'gripper-events' (a field of 'manual', 'sim-events')")
     msg = config_error(write(tmp_path, {"motion": {"teacher": {"kind": "track4world", "repo": "r"}}}))
     assert "(2 errors)" in msg and "stages.motion.teacher.checkpoint: Field required" in msg and "stages.motion.teacher.da3_snapshot: Field required" in msg
 

@@ -33,6 +33,11 @@ class AnnotateStage(Stage):
             return {"annotator": {"kind": "none"}}
         return {"annotator": make_annotator(p, config).identity(), "review_state": p.review_state}
 
+    def code_modules(self, config: RunConfig) -> list[str]:
+        """The configured annotator's module too (it is loaded by name, so no import reaches it)."""
+        p = config.stages.annotate
+        return [type(self).__module__] + ([ANNOTATORS.backend_of(p).module] if p is not None else [])
+
     def check(self, config: RunConfig, episodes) -> None:
         """Plan time: what the annotator's config names exists (e.g. the VLM's views)."""
         p = config.stages.annotate

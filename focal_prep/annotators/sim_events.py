@@ -528,8 +528,8 @@ class SimEventsAnnotator:
         a = raw_acts.get(key)
         if acts is None or a is None:
             return key, {"by": "index", "checked": False}
-        n = min(len(a), len(acts))
-        dist = action_distance(acts[:n], a[self.p.offset : self.p.offset + n][: n]) if len(a) >= n else float("inf")
+        seg = a[self.p.offset : self.p.offset + len(acts)]  # the raw actions of the frames the dataset holds
+        dist = action_distance(acts, seg) if len(seg) == len(acts) else float("inf")
         if not dist <= self.p.match_threshold:
             usable = {k: v for k, v in raw_acts.items() if v is not None}
             m = match_one(ep, acts, usable, self.p.match_threshold)

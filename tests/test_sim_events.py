@@ -18,7 +18,7 @@ from focal_prep.errors import DataError
 mujoco = pytest.importorskip("mujoco")
 
 from focal_prep.annotators.sim_events import (  # noqa: E402
-    SceneFacts, SimEventsAnnotator, bddl_event, debounce, derive_events, replay_facts, scene_index, subtask_starts,
+    SimEventsAnnotator, bddl_event, debounce, derive_events, replay_facts, scene_index, subtask_starts,
 )
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -35,8 +35,7 @@ from __future__ import annotations
 
 import hashlib
 import importlib.util
-from dataclasses import dataclass, field
-from pathlib import Path
+from dataclasses import dataclass
 from typing import Any, Sequence
 
 import numpy as np
@@ -279,7 +278,7 @@ class SceneIndex:
     entity_geoms: list[np.ndarray]  # per entity: its collision geoms (all its geoms when it has none)
     finger_bodies: np.ndarray  # body ids of the fingers
     joints: list[list[tuple[int, float, float]]]  # per entity: (qpos address, closed position, farthest range distance)
-    movable: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    movable: np.ndarray  # bool [E]: the entity has a free joint
 
 
 def _subtree_labels(model, own: np.ndarray) -> np.ndarray:

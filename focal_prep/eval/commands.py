@@ -23,7 +23,8 @@ from .boundaries import TOLERANCES, Segmentation, episode_metrics, summarize
 
 
 def _current_units(cfg: RunConfig, stage: str, episodes: list[int] | None) -> tuple[dict[int, Path], Any]:
-    """episode -> the unit folder of its current fingerprint; a missing one is a ConfigError."""
+    """episode -> the unit folder of its current fingerprint (excluded episodes left out); a
+    missing one is a ConfigError."""
     from ..engine import build_plan
 
     plan = build_plan(cfg, stage=stage, episodes=episodes)
@@ -31,6 +32,8 @@ def _current_units(cfg: RunConfig, stage: str, episodes: list[int] | None) -> tu
     out, missing = {}, []
     for u in plan.units.get(stage, []):
         d = plan.store.unit_dir(stage, u.unit, u.fingerprint)
+        if u.status == "excluded":  # on_bad_episode: exclude: no output to score (the run's report says why)
+            continue
         if (d / "record.json").exists():
             out[u.episode] = d
         else:

@@ -25,8 +25,8 @@ def load_annotations(cfg: RunConfig) -> dict[int, tuple[AnnotationRecord, bool]]
     assert plan.store is not None
     out: dict[int, tuple[AnnotationRecord, bool]] = {}
     for u in plan.units.get("annotate", []):
-        d = plan.store.unit_dir("annotate", u.unit, u.fingerprint)
-        if (d / ANNOTATION_FILE).exists():
+        d = plan.store.unit_dir("annotate", u.unit, u.fingerprint) if u.fingerprint else None
+        if d is not None and (d / ANNOTATION_FILE).exists():
             out[u.episode] = (read_annotation(d), False)
             continue
         parent = plan.store.unit_parent("annotate", u.unit)

@@ -31,9 +31,12 @@ def _current_units(cfg: RunConfig, stage: str, episodes: list[int] | None) -> tu
     assert plan.store is not None
     out, missing = {}, []
     for u in plan.units.get(stage, []):
-        d = plan.store.unit_dir(stage, u.unit, u.fingerprint)
         if u.status == "excluded":  # on_bad_episode: exclude: no output to score (the run's report says why)
             continue
+        if u.pending:  # its upstream has not run: its output cannot be in the cache
+            missing.append(u.episode)
+            continue
+        d = plan.store.unit_dir(stage, u.unit, u.fingerprint)
         if (d / "record.json").exists():
             out[u.episode] = d
         else:
@@ -47,7 +50,7 @@ def _current_units(cfg: RunConfig, stage: str, episodes: list[int] | None) -> tu
 
 def load_annotations(cfg: RunConfig, episodes: list[int] | None = None) -> dict[int, Any]:
     """episode -> its AnnotationRecord from the annotate stage's current cache."""
-    from ..stages.common import read_annotation
+    from ..stages.annotation_files import read_annotation
 
     if cfg.stages.annotate is None:
         raise ConfigError(f"{cfg.source_path}: no `stages.annotate`: nothing to evaluate")

@@ -295,6 +295,9 @@ class GeometryTeacherCommon(ComponentParams):
     kind: str = Field(description="the backend (one of its registry's names)")
     mode: Literal["crop", "pad"] = "crop"
     batch_frames: int = Field(8, ge=1)
+    prepare_workers: int = Field(2, ge=0, description=(
+        "Threads decoding the views and preparing batches ahead of the model (0: in the unit's thread). How, not what: "
+        "in no fingerprint (the same bytes with any number)."))
 
 
 class PatchStatsTeacherParams(GeometryTeacherCommon):
@@ -311,6 +314,9 @@ class VGGTTeacherParams(GeometryTeacherCommon):
     checkpoint: Path = Field(description="Local VGGT weights (model.pt or a from_pretrained folder of facebook/VGGT-1B).")
     dtype: Literal["auto", "bf16", "fp16", "fp32"] = Field("auto", description="Autocast precision; auto: bf16 (fp16 below compute capability 8), fp32 on CPU.")
     device: Literal["auto", "cpu", "cuda"] = "auto"
+    resize: Literal["pil", "torch"] = Field("pil", description=(
+        "Where VGGT's bicubic resize runs. pil: PIL on the prepare threads (VGGT's own code); torch: PIL's filter in "
+        "fixed point on the model's device (the GPU), uint8 frames copied to it; equal to PIL by test. In the identity."))
 
 
 VGGT_HINT = ("`vggt` itself is on no package index: install it from its git source, "
@@ -333,6 +339,7 @@ class MotionTeacherCommon(ComponentParams):
     runs_on: ClassVar[str] = "gpu"
 
     kind: str = Field(description="the backend (one of its registry's names)")
+    prepare_workers: int = Field(2, ge=0, description="Threads preparing clips ahead of the model (0: in the unit's thread); in no fingerprint.")
 
 
 class DISFlowTeacherParams(MotionTeacherCommon):
@@ -352,6 +359,10 @@ class Track4WorldTeacherParams(MotionTeacherCommon):
     da3_snapshot: Path = Field(description="Local snapshot folder of depth-anything/DA3-GIANT-1.1.")
     dtype: Literal["auto", "fp16", "fp32"] = Field("auto", description="auto: fp16 autocast on CUDA (as upstream), fp32 on CPU.")
     device: Literal["auto", "cpu", "cuda"] = "auto"
+    convnext_weights: Path | None = Field(None, description=(
+        "Local torchvision convnext_tiny weights (convnext_tiny-983f1562.pth) for the context encoder, used only when the "
+        "checkpoint lacks ctx_encoder.* (upstream downloads them; we never do). Not in the identity: the context encoder "
+        "does not feed flow_aggregator3d, whose output is the target."))
 
 
 MOTION_TEACHERS = Registry("motion teacher", "kind", {

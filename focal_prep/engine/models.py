@@ -23,7 +23,8 @@ from ..hashing import sha256_json
 T = TypeVar("T")
 
 _CACHE: dict[str, Any] = {}
-_LOCK = threading.Lock()
+_LOCK = threading.Lock()  # guards the dicts below; never held while a component builds
+_BUILDING: dict[str, tuple[threading.Lock, list[int]]] = {}  # key -> (its build lock, [thread id building it])
 BUILDS: Counter[str] = Counter()  # "<kind>:<key hash>" -> builds in this process (tests count these)
 _USERS: dict[str, set[str]] = {}  # key -> stages whose units used it
 _STAGE = threading.local()  # the stage whose unit this thread runs (set by the executor)
@@ -31,15 +32,38 @@ _STAGE = threading.local()  # the stage whose unit this thread runs (set by the 
 
 def shared_model(key: Any, build: Callable[[], T]) -> T:
     """The component for ``key`` (any JSON-able identity; a dict's first key names its kind,
-    e.g. ``{"geometry_teacher": identity}``) in this process, built once."""
+    e.g. ``{"geometry_teacher": identity}``) in this process, built once.
+
+    ``build`` runs outside the process-wide lock, under a lock of its own key: a build may
+    itself ask for other components (a teacher adapter asks for its model), and threads
+    asking for the same key wait for the one build instead of building twice. A build that
+    asks for its own key would wait on itself forever: that is a RuntimeError instead. A
+    build that raises caches nothing (the next caller builds again)."""
     k = key if isinstance(key, str) else sha256_json(key)
     kind = next(iter(key)) if isinstance(key, dict) and key else "component"
+    me = threading.get_ident()
     with _LOCK:
-        if k not in _CACHE:
-            _CACHE[k] = build()
-            BUILDS[f"{kind}:{k[:12]}"] += 1
         _USERS.setdefault(k, set()).add(getattr(_STAGE, "name", ""))
-        return _CACHE[k]
+        if k in _CACHE:
+            return _CACHE[k]
+        key_lock, builder = _BUILDING.setdefault(k, (threading.Lock(), [0]))
+        if builder[0] == me:
+            raise RuntimeError(f"shared_model: building {kind}:{k[:12]} asked for the same component again (a build must not need itself)")
+    with key_lock:
+        with _LOCK:
+            if k in _CACHE:  # another thread built it while this one waited
+                return _CACHE[k]
+            builder[0] = me
+        try:
+            value = build()
+        finally:
+            builder[0] = 0
+        with _LOCK:
+            _CACHE[k] = value
+            BUILDS[f"{kind}:{k[:12]}"] += 1
+            if _BUILDING.get(k, (None,))[0] is key_lock:
+                del _BUILDING[k]
+        return value
 
 
 def set_current_stage(name: str) -> None:

@@ -20,7 +20,7 @@ from ..errors import DataError
 from ..teachers import geometry_teacher_identity, make_geometry_teacher
 from ..teachers.base import with_resolved_paths
 from .common import ATOMS_FILE, read_masks
-from .teacher_pass import episode_atoms, run_teacher
+from .teacher_pass import decode_views, episode_atoms, run_teacher
 
 
 class GeometryStage(Stage):
@@ -44,7 +44,7 @@ class GeometryStage(Stage):
         teacher = make_geometry_teacher(with_resolved_paths(p.teacher, ctx.config))  # built once per worker process
         views = ctx.params["views"]
         masks = read_masks(ctx.upstream["masks"])
-        frames = [ctx.source.frames(ep, v) for v in views]  # V x [T,H,W,3]
+        frames = decode_views(ctx.source, ep, views, p.teacher.prepare_workers)  # V x [T,H,W,3], cameras in parallel
         T = ep.length
         grids = [teacher.grid_map(*masks.shapes[v]) for v in views]
         atoms = [episode_atoms(masks, v, gm, range(T)) for v, gm in zip(views, grids)]
@@ -63,6 +63,7 @@ class GeometryStage(Stage):
             entities=masks.entities,
             episode=ep.episode_index,
             what="geometry teacher features",
+            workers=p.teacher.prepare_workers,
         )
         res.save(ctx.out_dir / ATOMS_FILE)
         return {"atoms": int(len(res.code)), "atoms_per_frame_view": round(len(res.code) / max(1, T * len(views)), 3)}

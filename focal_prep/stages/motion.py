@@ -40,7 +40,8 @@ class MotionStage(Stage):
     def run(self, ctx: UnitContext) -> dict[str, Any]:
         ep = ctx.episode
         assert ep is not None
-        teacher = make_motion_teacher(with_resolved_paths(ctx.config.stages.motion.teacher, ctx.config))  # built once per worker process
+        tp = ctx.config.stages.motion.teacher
+        teacher = make_motion_teacher(with_resolved_paths(tp, ctx.config))  # built once per worker process
         view, H, K = ctx.params["view"], ctx.params["horizon"], ctx.params["clip_frames"]
         masks = read_masks(ctx.upstream["masks"])
         frames = ctx.source.frames(ep, view)
@@ -59,6 +60,7 @@ class MotionStage(Stage):
             episode=ep.episode_index,
             what="motion teacher features",
             expand=lambda f: f[None, None],  # [P, D] -> [B=1, V=1, P, D]
+            workers=tp.prepare_workers,
         )
         res = _with_incomplete_anchors(res, atoms, complete, teacher.dim)
         res.save(ctx.out_dir / ATOMS_FILE)

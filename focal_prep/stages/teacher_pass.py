@@ -16,7 +16,7 @@ from ..math.atoms import frame_atom_coverage
 from ..math.coverage import GridMap
 from ..math.pooling import atom_sums
 from ..masks import EpisodeMasks
-from ..teachers.prefetch import prefetch
+from ..teachers.prefetch import map_in_threads, prefetch
 from .common import AtomSums
 
 
@@ -33,6 +33,12 @@ class EpisodeAtoms:
         if t not in self._done:
             self._done[t] = frame_atom_coverage(self.masks.frame_codes(self.view, t), self.gm, self.mats)
         return self._done[t]
+
+
+def decode_views(source: Any, ep: Any, views: list[str], workers: int = 2) -> list[np.ndarray]:
+    """Every frame of each view, uint8 [T, H, W, 3] per view; the views decoded in parallel
+    (one thread per camera, up to ``workers``)."""
+    return map_in_threads(lambda v: source.frames(ep, v), list(views), workers)
 
 
 def episode_atoms(masks: EpisodeMasks, view: str, gm: GridMap, frames: Iterable[int] | None = None) -> EpisodeAtoms:
@@ -61,10 +67,12 @@ def run_teacher(
     episode: int,
     what: str,
     expand: Callable[[Any], Any] = lambda f: f,
+    workers: int = 2,
 ) -> AtomSums:
     """Teacher pass over ``batches`` (arrays of frame indices) for the given views' atoms.
 
-    ``prepare(frame_indices)`` runs on prefetch threads; ``forward(prepared)`` returns features
+    ``prepare(frame_indices)`` runs on ``workers`` prefetch threads (the teacher's
+    ``prepare_workers``), each preparing one batch, up to ``workers + 1`` batches ahead; ``forward(prepared)`` returns features
     [B, V, P, D] (``expand`` adapts a motion teacher's [P, D]); their atom sums are reduced
     where the features live. Sums that are not finite name the episode and frame."""
     rows_f, rows_v, rows_c, rows_s, rows_m = [], [], [], [], []
@@ -75,7 +83,7 @@ def run_teacher(
                 a[t]
         return prepare(idx)
 
-    for idx, prepared in prefetch(cpu_work, batches):
+    for idx, prepared in prefetch(cpu_work, batches, workers):
         feats = expand(forward(prepared))
         cov = [[atoms[v][int(t)][1] for v in range(len(atoms))] for t in idx]
         sums = atom_sums(feats, padded_weights(cov, n_patches))  # [B, V, A_max, D] float64

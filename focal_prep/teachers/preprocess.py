@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -34,6 +35,25 @@ class VGGTPreprocess:
         out = np.ones((self.target, self.target, 3), np.float32)  # VGGT pads with 1.0 (white)
         top, left = int(g.rows.offset), int(g.cols.offset)
         out[top : top + new_h, left : left + new_w] = img
+        return out
+
+    def apply_torch(self, images: Any) -> Any:
+        """uint8 [N, H, W, 3] tensor (any device) -> float32 [N, h, w, 3] in [0, 1]: ``apply``
+        with PIL's bicubic done by ``resize_bicubic_pil`` where the tensor lives (bit-equal)."""
+        import torch
+
+        from .resize import resize_bicubic_pil
+
+        g = self.grid_map(*images.shape[1:3])
+        new_h = round(images.shape[1] * g.rows.scale)
+        new_w = round(images.shape[2] * g.cols.scale)
+        img = resize_bicubic_pil(images, new_h, new_w).float() / 255.0
+        if self.mode == "crop":
+            top = int(-g.rows.offset)
+            return img[:, top : top + g.rows.n_cells * self.patch]
+        out = torch.ones((images.shape[0], self.target, self.target, 3), dtype=torch.float32, device=images.device)
+        top, left = int(g.rows.offset), int(g.cols.offset)
+        out[:, top : top + new_h, left : left + new_w] = img
         return out
 
     def describe(self) -> dict:

@@ -58,8 +58,69 @@ def check_paths(params: Any) -> tuple[Path, Path, Path]:
     return repo, ckpt, da3
 
 
+class ConvNeXtWeightsMissing(ConfigError):
+    """Neither the Track4World checkpoint nor a configured local file holds the weights of its
+    ConvNeXt context encoder (upstream would download torchvision's ``convnext_tiny``)."""
+
+
+class NetworkAccessAtLoad(ConfigError):
+    """The upstream code asked ``torch.hub`` for something while the model was being built."""
+
+
+CTX = "ctx_encoder."
+
+
+def _no_hub(what: str) -> Any:
+    def refuse(*args: Any, **kwargs: Any) -> Any:
+        raise NetworkAccessAtLoad(
+            f"Track4World's code asked torch.hub.{what}({', '.join(map(repr, args))}) while loading; focal-prep loads "
+            "every weight from local files (checkpoint, da3_snapshot, convnext_weights) and never downloads"
+        )
+
+    return refuse
+
+
+def convnext_state_from_torchvision(file: Path, own: dict[str, Any]) -> dict[str, Any]:
+    """The context encoder's weights from a local torchvision ``convnext_tiny`` state dict,
+    transformed as upstream's ``ConvNeXt(init_weights=True)`` does (keys the encoder has; the
+    2x2 downsampling conv ``features.4.1.weight`` resampled to the encoder's dilated 3x3, bicubic,
+    times 4/9). A file without them, or of other shapes, is a ConfigError naming it."""
+    import torch.nn.functional as F
+
+    from .vggt import torch_load_state
+
+    try:
+        sd = torch_load_state(file)
+    except Exception as e:  # noqa: BLE001
+        raise ConfigError(f"stages.motion.teacher.convnext_weights: {file} cannot be read as a torch state dict: {type(e).__name__}: {e}") from None
+    if isinstance(sd, dict) and isinstance(sd.get("state_dict"), dict):
+        sd = sd["state_dict"]
+    if not isinstance(sd, dict):
+        raise ConfigError(f"stages.motion.teacher.convnext_weights: {file} is not a state dict")
+    out = {}
+    for k, v in sd.items():
+        if k not in own:
+            continue
+        if k == "features.4.1.weight" and tuple(v.shape[-2:]) == (2, 2):
+            v = F.interpolate(v.float(), (3, 3), mode="bicubic", align_corners=True) * (4 / 9.0)
+        if tuple(v.shape) != tuple(own[k].shape):
+            raise ConfigError(f"stages.motion.teacher.convnext_weights: {file}: {k} is {tuple(v.shape)}, the context encoder's is {tuple(own[k].shape)}")
+        out[k] = v
+    missing = [k for k in own if k not in out]
+    if missing:
+        raise ConfigError(f"stages.motion.teacher.convnext_weights: {file} lacks {len(missing)} weights of the ConvNeXt context encoder (e.g. {missing[:2]}); "
+                          "it should be torchvision's convnext_tiny state dict (convnext_tiny-983f1562.pth)")
+    return out
+
+
 def load_track4world(params: Any, device: str) -> Any:
-    """Upstream's ``load_model`` (demo.py) for the DA3 variant, from local paths only."""
+    """Upstream's ``load_model`` (demo.py) for the DA3 variant, from local paths only.
+
+    No network: the DA3 hub name is pointed at the local snapshot, the ConvNeXt context
+    encoder is built without torchvision's download (``init_weights=False``) and gets its
+    weights from the checkpoint (``ctx_encoder.*``) or else from ``convnext_weights`` (a local
+    torchvision ``convnext_tiny`` file), and any ``torch.hub`` download during the build is a
+    named error. ``HF_HUB_OFFLINE`` is set for the process if unset."""
     from unittest import mock
 
     from .vggt import torch_load_state
@@ -77,20 +138,41 @@ def load_track4world(params: Any, device: str) -> Any:
         raise ConfigError(f"`track4world` was imported from {t4w.__file__}, not from the configured checkout {repo}")
     config = json.loads((repo / "track4world" / "config" / "eval" / "v1.json").read_text())
     hub_load = t4w.DepthAnything3.from_pretrained
+    convnext = t4w.ConvNeXt
 
     def from_local(_repo_id: str, *args: Any, **kwargs: Any) -> Any:
         return hub_load(str(da3), *args, **kwargs)
 
-    with mock.patch.object(t4w.DepthAnything3, "from_pretrained", from_local):
-        model = t4w.Track4World(**config["model"], seqlen=16, use_3d=True, use_model="depthanythingv3")
+    def convnext_offline(*args: Any, **kwargs: Any) -> Any:
+        kwargs["init_weights"] = False  # upstream passes True: torchvision's pretrained download
+        return convnext(*args, **kwargs)
+
+    import torch
+
     try:
         sd = torch_load_state(ckpt)
     except Exception as e:  # noqa: BLE001
         raise ConfigError(f"Track4World checkpoint {ckpt} cannot be read as a torch state dict: {type(e).__name__}: {e}") from None
     if not isinstance(sd, dict) or not any(k.startswith("flow_aggregator3d.") for k in sd):
         raise ConfigError(f"{ckpt} is not a Track4World (DA3) checkpoint: no flow_aggregator3d weights")
+    with (mock.patch.object(t4w.DepthAnything3, "from_pretrained", from_local), mock.patch.object(t4w, "ConvNeXt", convnext_offline),
+          mock.patch.object(torch.hub, "load_state_dict_from_url", _no_hub("load_state_dict_from_url")),
+          mock.patch.object(torch.hub, "load", _no_hub("load")), mock.patch.object(torch.hub, "download_url_to_file", _no_hub("download_url_to_file"))):
+        model = t4w.Track4World(**config["model"], seqlen=16, use_3d=True, use_model="depthanythingv3")
+    ctx_own = {k[len(CTX):]: v for k, v in model.state_dict().items() if k.startswith(CTX)}
+    in_ckpt = [k for k in ctx_own if CTX + k in sd]
+    if len(in_ckpt) < len(ctx_own):
+        if params.convnext_weights is None:
+            raise ConvNeXtWeightsMissing(
+                f"{ckpt} has {len(in_ckpt)} of the {len(ctx_own)} weights of Track4World's ConvNeXt context encoder (ctx_encoder.*), and "
+                "stages.motion.teacher.convnext_weights is not set: upstream would download torchvision's convnext_tiny weights, "
+                "focal-prep never downloads. Set convnext_weights to a local copy of torchvision's convnext_tiny-983f1562.pth "
+                "(docs/teachers.md)"
+            )
+        sd = {k: v for k, v in sd.items() if not k.startswith(CTX)}
+        sd.update({CTX + k: v for k, v in convnext_state_from_torchvision(Path(params.convnext_weights), ctx_own).items()})
     missing, _ = model.load_state_dict(sd, strict=False)  # strict=False as upstream
-    ours = [k for k in missing if k.startswith(("flow_aggregator3d.", "dot_fc2."))]
+    ours = [k for k in missing if k.startswith(("flow_aggregator3d.", "dot_fc2.", CTX))]
     if ours:
         raise ConfigError(f"{ckpt}: {len(ours)} weights of the layers this teacher reads are missing (e.g. {ours[:2]})")
     del sd

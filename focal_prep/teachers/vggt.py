@@ -156,6 +156,7 @@ class VGGTGeometryTeacher:
         self.device = device or worker_device(params.device)
         self.precision = resolve_dtype(params.dtype, self.device)
         self._batch = params.batch_frames
+        self.resize = getattr(params, "resize", "pil")
         if model is None:
             key = {"teacher": "vggt", "checkpoint_sha256": checkpoint_sha256(params.checkpoint), "device": self.device}
             model = shared_model(key, lambda: load_vggt(params.checkpoint, self.device))
@@ -169,7 +170,7 @@ class VGGTGeometryTeacher:
             "model": "facebookresearch/vggt VGGT-1B aggregator (vggt.models.vggt.VGGT)",
             "code_sha256": vggt_code_sha256(),
             "checkpoint_sha256": ckpt,
-            "preprocessing": VGGTPreprocess(mode=params.mode).describe(),
+            "preprocessing": VGGTPreprocess(mode=params.mode).describe(),  # resize pil | torch: bit-equal (tests), not here
             "layer": LAYER,
             "dim": DIM,
             "views": "jointly along S in the configured order; view 0 is the reference frame",
@@ -202,7 +203,9 @@ class VGGTGeometryTeacher:
 
     def prepare(self, frames: np.ndarray) -> Any:
         """uint8 [B, V, H, W, 3] -> float32 [B, V, 3, h, w] in [0, 1], VGGT's exact
-        ``load_and_preprocess_images`` (no normalisation: the model does it); pinned with CUDA."""
+        ``load_and_preprocess_images`` (no normalisation: the model does it); pinned with CUDA.
+        With ``resize: torch`` the frames stay uint8 [B, V, H, W, 3] here (a pinned copy: 1/4 of
+        the bytes to move) and ``forward`` resizes them on the device, bit-equal to PIL."""
         import torch
 
         from .gpu import pin
@@ -211,6 +214,8 @@ class VGGTGeometryTeacher:
         if frames.ndim != 5 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
             raise ValueError(f"VGGT prepare expects uint8 [B, V, H, W, 3], got {frames.dtype} {frames.shape}")
         self.grid_map(*frames.shape[2:4])
+        if self.resize == "torch":
+            return pin(torch.from_numpy(np.ascontiguousarray(frames)))
         B, V = frames.shape[:2]
         imgs = np.stack([np.stack([self.pre.apply(frames[b, v]) for v in range(V)]) for b in range(B)])  # [B,V,h,w,3]
         return pin(torch.from_numpy(imgs).permute(0, 1, 4, 2, 3).contiguous())
@@ -235,8 +240,14 @@ class VGGTGeometryTeacher:
 
         Runs in chunks of ``batch_frames`` frames; on CUDA out-of-memory the chunk is halved
         (kept smaller for later batches), down to one frame."""
+        import torch
+
         from .gpu import forward_with_oom_fallback, to_device
 
         images = to_device(prepared, self.device)
+        if images.dtype == torch.uint8:  # resize: torch -> VGGT's preprocessing here, on the device
+            B, V = images.shape[:2]
+            images = self.pre.apply_torch(images.reshape(B * V, *images.shape[2:]))
+            images = images.reshape(B, V, *images.shape[1:]).permute(0, 1, 4, 2, 3).contiguous()
         out, self._batch = forward_with_oom_fallback(self._forward_chunk, images, self._batch, what="VGGT")
         return out

@@ -11,9 +11,11 @@ functions write from scratch:
   keys (``aggregator.camera_token`` [1, 2, 1, embed_dim], ``aggregator.register_token``,
   ``aggregator.patch_embed.proj.*``, ``aggregator.frame_blocks.N.attn.qkv.weight`` ...) and
   its aggregator return value (``[B, S, 5 + P, 2 * embed_dim]`` per layer, ``patch_start_idx``
-  = 5). It differs in size: 1 frame + 1 global block (VGGT-1B: 24 + 24) whose attention and
-  MLP go through a 16-d bottleneck (VGGT: 1024-d, 16 heads), so 93 frames at 518x518 fit in a
-  CI test; tokens stay 1024-d so the features are VGGT-1B's 2048-d.
+  = 5). It differs in size and depth of computation: 1 frame + 1 global block (VGGT-1B: 24 +
+  24), each a linear-time token mixing (mean over the sequence, gated) through a 16-d
+  bottleneck with layer scale (no norm, no MLP), and a
+  patch embedding through 8 channels, so that 93 frames x 2 views at 518x518 fit in a CI test
+  on a CPU; tokens stay 1024-d so the features are VGGT-1B's 2048-d.
 - ``write_track4world_checkout(root)``: a checkout with Track4World's layout
   (``track4world/nets/model.py`` class ``Track4World`` taking ``**v1.json["model"]``,
   ``seqlen``, ``use_3d``, ``use_model``; ``DepthAnything3.from_pretrained`` in that module's
@@ -42,7 +44,6 @@ _VGGT_FILES = {
     "vggt/layers/__init__.py": """
         from .patch_embed import PatchEmbed
         from .block import Block
-        from .mlp import Mlp
         from .layer_scale import LayerScale
         from .attention import Attention
     """,
@@ -51,16 +52,17 @@ _VGGT_FILES = {
 
 
         class PatchEmbed(nn.Module):
-            '''[N, 3, H, W] -> [N, (H/p)*(W/p), embed_dim], row-major (conv, then flatten).'''
+            '''[N, 3, H, W] -> [N, (H/p)*(W/p), embed_dim], row-major: a p x p conv to a few
+            channels, then a linear map to embed_dim (VGGT-1B: one conv straight to 1024).'''
 
-            def __init__(self, img_size=518, patch_size=14, in_chans=3, embed_dim=1024):
+            def __init__(self, img_size=518, patch_size=14, in_chans=3, embed_dim=1024, inner=8):
                 super().__init__()
                 self.patch_size = patch_size
-                self.proj = nn.Conv2d(in_chans, embed_dim, patch_size, patch_size)
-                self.norm = nn.Identity()
+                self.proj = nn.Conv2d(in_chans, inner, patch_size, patch_size)
+                self.expand = nn.Linear(inner, embed_dim)
 
             def forward(self, x):
-                return self.norm(self.proj(x).flatten(2).transpose(1, 2))
+                return self.expand(self.proj(x).flatten(2).transpose(1, 2))
     """,
     "vggt/layers/layer_scale.py": """
         import torch
@@ -75,68 +77,46 @@ _VGGT_FILES = {
             def forward(self, x):
                 return x * self.gamma
     """,
-    "vggt/layers/mlp.py": """
-        import torch.nn as nn
-
-
-        class Mlp(nn.Module):
-            def __init__(self, in_features, hidden_features, bias=True):
-                super().__init__()
-                self.fc1 = nn.Linear(in_features, hidden_features, bias=bias)
-                self.act = nn.GELU()
-                self.fc2 = nn.Linear(hidden_features, in_features, bias=bias)
-
-            def forward(self, x):
-                return self.fc2(self.act(self.fc1(x)))
-    """,
     "vggt/layers/attention.py": """
         import torch.nn as nn
-        import torch.nn.functional as F
 
 
         class Attention(nn.Module):
-            '''Multi-head self-attention over dim-wide tokens, through an inner width of
-            num_heads * head_dim (the stand-in's bottleneck), with VGGT's parameter names.'''
+            '''Token mixing with VGGT's attention parameter names (qkv, proj): each token's value
+            plus the values averaged over the sequence, gated by its query against the mean key,
+            through an inner width of num_heads * head_dim; linear in the sequence length.'''
 
             def __init__(self, dim, num_heads=2, head_dim=8, qkv_bias=True, proj_bias=True, qk_norm=True):
                 super().__init__()
-                self.num_heads, self.head_dim = num_heads, head_dim
                 inner = num_heads * head_dim
                 self.qkv = nn.Linear(dim, 3 * inner, bias=qkv_bias)
-                self.q_norm = nn.LayerNorm(head_dim) if qk_norm else nn.Identity()
-                self.k_norm = nn.LayerNorm(head_dim) if qk_norm else nn.Identity()
                 self.proj = nn.Linear(inner, dim, bias=proj_bias)
 
             def forward(self, x, pos=None):
-                B, N, _ = x.shape
-                q, k, v = self.qkv(x).reshape(B, N, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
-                x = F.scaled_dot_product_attention(self.q_norm(q), self.k_norm(k), v)
-                return self.proj(x.transpose(1, 2).reshape(B, N, -1))
+                q, k, v = self.qkv(x).chunk(3, dim=-1)
+                gate = (q * k.mean(dim=1, keepdim=True)).sigmoid()
+                return self.proj(v + gate * v.mean(dim=1, keepdim=True))
     """,
     "vggt/layers/block.py": """
+        import torch
         import torch.nn as nn
 
         from .attention import Attention
         from .layer_scale import LayerScale
-        from .mlp import Mlp
 
 
         class Block(nn.Module):
-            '''Pre-norm transformer block: x + ls1(attn(norm1(x))), then x + ls2(mlp(norm2(x))).'''
+            '''x + ls1 * attn(x): one attention with layer scale (VGGT's blocks also pre-normalise
+            and add an MLP; left out so that 1024-wide tokens stay cheap on a CPU).'''
 
-            def __init__(self, dim, num_heads=2, mlp_ratio=0.015625, qkv_bias=True, proj_bias=True, ffn_bias=True,
+            def __init__(self, dim, num_heads=2, mlp_ratio=4.0, qkv_bias=True, proj_bias=True, ffn_bias=True,
                          init_values=0.01, qk_norm=True, rope=None, head_dim=8):
                 super().__init__()
-                self.norm1 = nn.LayerNorm(dim)
                 self.attn = Attention(dim, num_heads, head_dim, qkv_bias, proj_bias, qk_norm)
                 self.ls1 = LayerScale(dim, init_values)
-                self.norm2 = nn.LayerNorm(dim)
-                self.mlp = Mlp(dim, max(1, int(dim * mlp_ratio)), bias=ffn_bias)
-                self.ls2 = LayerScale(dim, init_values)
 
             def forward(self, x, pos=None):
-                x = x + self.ls1(self.attn(self.norm1(x), pos=pos))
-                return x + self.ls2(self.mlp(self.norm2(x)))
+                return torch.addcmul(x, self.ls1.gamma, self.attn(x, pos=pos))
     """,
     "vggt/models/aggregator.py": """
         import torch
@@ -152,7 +132,7 @@ _VGGT_FILES = {
         class Aggregator(nn.Module):
             '''Alternating frame / global attention over [B, S, 3, H, W] images in [0, 1].'''
 
-            def __init__(self, img_size=518, patch_size=14, embed_dim=1024, depth=1, num_heads=2, mlp_ratio=0.015625,
+            def __init__(self, img_size=518, patch_size=14, embed_dim=1024, depth=1, num_heads=2, mlp_ratio=4.0,
                          num_register_tokens=4, block_fn=Block, qkv_bias=True, proj_bias=True, ffn_bias=True,
                          patch_embed="conv", aa_order=["frame", "global"], aa_block_size=1, qk_norm=True,
                          rope_freq=-1, init_values=0.01):
@@ -337,7 +317,7 @@ _T4W_FILES = {
             def __init__(self, block_setting: List[CNBlockConfig], stochastic_depth_prob=0.0, layer_scale=1e-6, init_weights=True):
                 super().__init__()
                 c0 = block_setting[0].input_channels
-                layers = [nn.Sequential(nn.Conv2d(3, c0, 4, 4), LayerNorm2d(c0, eps=1e-6))]
+                layers = [nn.Sequential(nn.Conv2d(3, c0, 8, 8), LayerNorm2d(c0, eps=1e-6))]  # upstream: 4x4, stride 4
                 for cnf in block_setting:
                     layers.append(nn.Sequential(*[CNBlock(cnf.input_channels, layer_scale) for _ in range(cnf.num_layers)]))
                     if cnf.out_channels is not None:
@@ -401,10 +381,9 @@ _T4W_FILES = {
                 tok = (tok + self.local(tok)).reshape(B, S, h * w, self.dim)  # per frame
                 mixed = tok + self.cross(tok.mean(dim=1, keepdim=True))  # each patch sees that patch in every frame
                 feats = torch.cat([tok, mixed], dim=-1)
-                d = self.depth(mixed.reshape(B * S, h, w, self.dim).permute(0, 3, 1, 2))
-                d = F.interpolate(d, (H, W), mode="bilinear", align_corners=False).reshape(B, S, 2, H, W)
+                d = self.depth(mixed.reshape(B * S, h, w, self.dim).permute(0, 3, 1, 2)).reshape(B, S, 2, h, w)  # at patch resolution
                 eye = torch.eye(3, 4, device=imgs.device).expand(B, S, 3, 4)
-                K = torch.tensor([[W, 0, W / 2], [0, W, H / 2], [0, 0, 1.0]], device=imgs.device).expand(B, S, 3, 3)
+                K = torch.tensor([[w, 0, w / 2], [0, w, h / 2], [0, 0, 1.0]], device=imgs.device).expand(B, S, 3, 3)
                 return {"depth": d[:, :, 0].exp(), "depth_conf": 1 + d[:, :, 1].exp(), "extrinsics": eye, "intrinsics": K, "feats": feats}
     """,
     "track4world/nets/model.py": """
@@ -421,15 +400,12 @@ _T4W_FILES = {
 
 
         class FlowBlock(nn.Module):
-            def __init__(self, dim, hidden=16):
+            def __init__(self, dim):
                 super().__init__()
-                self.norm = nn.LayerNorm(dim)
                 self.mix = nn.Linear(dim, dim)
-                self.fc1, self.fc2 = nn.Linear(dim, hidden), nn.Linear(hidden, dim)
 
-            def forward(self, x):  # [B, S*P, C]: every token sees the clip's mean (global) and its own MLP
-                y = self.norm(x)
-                return x + self.mix(y.mean(dim=1, keepdim=True)) + self.fc2(F.gelu(self.fc1(y)))
+            def forward(self, x):  # [B, S*P, C]: every token gets the clip's mean, mapped (global mixing)
+                return x + self.mix(x.mean(dim=1, keepdim=True))
 
 
         class Global_Aggregator(nn.Module):
@@ -473,7 +449,7 @@ _T4W_FILES = {
                 flow3d = self.flow_aggregator3d(self.dot_fc2(global_features), image_14, patch_start_idx=self.patch_start_idx)
                 ctx = self.dot_conv(self.ctx_encoder(images_))
                 h, w = image_14.shape[-2] // 14, image_14.shape[-1] // 14
-                fmaps3d = F.interpolate(flow3d[-1].reshape(B * T, h, w, -1).permute(0, 3, 1, 2), (H // 8, W // 8), mode="area")
+                fmaps3d = flow3d[-1].reshape(B * T, h, w, -1).permute(0, 3, 1, 2)  # upstream: resized to H/8 x W/8
                 return fmaps3d, ctx, results["depth"], results["depth_conf"]
     """,
 }

@@ -191,7 +191,7 @@ def test_track4world_loads_with_the_network_blocked(standins):
         model = within(BOUND_S, load_track4world, _t4w_params(standins), "cpu")
     assert net.attempts == []
     sd = torch.load(standins["t4w_ckpt"], weights_only=True)
-    for k in ("ctx_encoder.features.0.0.weight", "backbone.patch.weight", "flow_aggregator3d.global_blocks.3.fc2.weight"):
+    for k in ("ctx_encoder.features.0.0.weight", "backbone.patch.weight", "flow_aggregator3d.global_blocks.3.mix.weight"):
         torch.testing.assert_close(model.state_dict()[k], sd[k], rtol=0, atol=0)
 
     # the stand-in really reaches for the network when asked the upstream way: the guard is not vacuous
@@ -247,6 +247,8 @@ def real_release(standins, demo_src, tmp_path_factory):
                                   "da3_snapshot": str(standins["da3"]), "prepare_workers": 2},
         "stages.geometry.audit.rows": [[0, 5], [1, 0]],
         "stages.motion.audit.rows": [[0, 3]],
+        # fewer, shorter clips than the demo's (H 10, K 10: 73 clips of 11 frames at 640x640) keep the test short
+        "horizon": 30, "clip_frames": 2,
     })
     models.clear_models()
     with NoNetwork() as net:

@@ -249,9 +249,10 @@ class Track4WorldMotionTeacher:
         if clip.ndim != 4 or clip.shape[-1] != 3 or clip.dtype != np.uint8 or clip.shape[0] < 2:
             raise ValueError(f"Track4World prepare expects a uint8 clip [T>=2, H, W, 3], got {clip.dtype} {clip.shape}")
         s = self.pre.resize
-        x = np.stack([cv2.resize(f, (s, s), interpolation=cv2.INTER_LINEAR) for f in clip]).astype(np.float32) / 255.0
-        x = (x - np.asarray(IMAGENET_MEAN, np.float32)) / np.asarray(IMAGENET_STD, np.float32)
-        return pin(torch.from_numpy(np.ascontiguousarray(x.transpose(0, 3, 1, 2))))
+        x = torch.from_numpy(np.stack([cv2.resize(f, (s, s), interpolation=cv2.INTER_LINEAR) for f in clip]))
+        x = x.permute(0, 3, 1, 2).float()  # one pass: uint8 NHWC -> float NCHW
+        mean, std = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
+        return pin(x.div_(255.0).sub_(mean).div_(std))  # in place, the same float32 ops as (x/255 - mean)/std
 
     def forward(self, prepared: Any) -> Any:
         """One clip [T, 3, 640, 640] -> float32 [45*45, 256] at time 0, on the model's device."""

@@ -274,7 +274,9 @@ def test_cli_audit_reruns_the_real_teachers_and_matches(real_release, capsys):
     cfg, release = real_release
     capsys.readouterr()
     with NoNetwork():
-        rc = within(BOUND_S, cli.main, ["audit", str(release), str(cfg)])
-    out = capsys.readouterr().out
-    assert rc == 0, out
-    assert "geometry" in out and "motion" in out
+        rc = within(BOUND_S, cli.main, ["audit", str(release), str(cfg), "--json"])
+    report = json.loads(capsys.readouterr().out)
+    assert rc == 0 and report["ok"], report["text"]
+    rows = sorted((r["branch"], r["episode"], r["frame"]) for r in report["rows"])
+    assert rows == [("geometry", 0, 5), ("geometry", 1, 0), ("motion", 0, 3)]  # the real teachers re-ran on each
+    assert all(r["ok"] and r["teacher_rtol"] == 1e-5 for r in report["rows"])  # fp32 on CPU

@@ -9,7 +9,9 @@ weighted sum of the input pixels under its filter window:
   to sum to 1 (``precompute_coeffs`` in PIL's ``Resample.c``);
 - weights are rounded to fixed point with 22 fractional bits (``normalize_coeffs_8bpc``), the
   sum starts at half a unit, and the result is shifted back and clamped to 0..255; the
-  horizontal pass's output is stored as uint8 before the vertical pass.
+  horizontal pass's output is stored as uint8 before the vertical pass (except for an image
+  more than 100 times taller than wide that shrinks vertically: ``Image.resize`` does that
+  pass first).
 
 ``resize_bicubic_pil`` does exactly this with int32 tensors (products < 2^30, sums < 2^31, as
 in PIL), so it is PIL's result bit for bit (tests compare many sizes, up and down, square and
@@ -78,8 +80,12 @@ def resize_bicubic_pil(images: Any, height: int, width: int) -> Any:
     if images.dtype != torch.uint8 or images.dim() != 4:
         raise ValueError(f"resize_bicubic_pil expects uint8 [N, H, W, C], got {images.dtype} {tuple(images.shape)}")
     x = images.to(torch.int32)
-    if width != images.shape[2]:
+    h, w = int(images.shape[1]), int(images.shape[2])
+    if h > w * 100 and height < h:  # PIL's Image.resize shrinks a very tall image vertically first
+        x = _pass(x, 1, height)
+        return (_pass(x, 2, width) if width != w else x).to(torch.uint8)
+    if width != w:
         x = _pass(x, 2, width)
-    if height != images.shape[1]:
+    if height != h:
         x = _pass(x, 1, height)
     return x.to(torch.uint8)

@@ -235,8 +235,16 @@ class VGGTGeometryTeacher:
             raise ConfigError(f"VGGT aggregator returned tokens {tuple(tokens.shape)}, expected {expect} (B, V, patch_start_idx + rows*cols, dim)")
         return tokens[:, :, int(start) :].reshape(B, V, rows * cols, self.dim).float()
 
+    def preprocess_on_device(self, frames: Any) -> Any:
+        """uint8 [B, V, H, W, 3] tensor -> float32 [B, V, 3, h, w]: ``prepare``'s output of the
+        PIL path, computed where the tensor lives (``resize: torch``)."""
+        B, V = frames.shape[:2]
+        x = self.pre.apply_torch(frames.reshape(B * V, *frames.shape[2:]))
+        return x.reshape(B, V, *x.shape[1:]).permute(0, 1, 4, 2, 3).contiguous()
+
     def forward(self, prepared: Any) -> Any:
-        """[B, V, 3, h, w] -> float32 [B, V, rows*cols, 2048] on the model's device.
+        """[B, V, 3, h, w] (or uint8 [B, V, H, W, 3] with ``resize: torch``) -> float32
+        [B, V, rows*cols, 2048] on the model's device.
 
         Runs in chunks of ``batch_frames`` frames; on CUDA out-of-memory the chunk is halved
         (kept smaller for later batches), down to one frame."""
@@ -246,8 +254,6 @@ class VGGTGeometryTeacher:
 
         images = to_device(prepared, self.device)
         if images.dtype == torch.uint8:  # resize: torch -> VGGT's preprocessing here, on the device
-            B, V = images.shape[:2]
-            images = self.pre.apply_torch(images.reshape(B * V, *images.shape[2:]))
-            images = images.reshape(B, V, *images.shape[1:]).permute(0, 1, 4, 2, 3).contiguous()
+            images = self.preprocess_on_device(images)
         out, self._batch = forward_with_oom_fallback(self._forward_chunk, images, self._batch, what="VGGT")
         return out

@@ -113,19 +113,9 @@ def convnext_state_from_torchvision(file: Path, own: dict[str, Any]) -> dict[str
     return out
 
 
-def load_track4world(params: Any, device: str) -> Any:
-    """Upstream's ``load_model`` (demo.py) for the DA3 variant, from local paths only.
-
-    No network: the DA3 hub name is pointed at the local snapshot, the ConvNeXt context
-    encoder is built without torchvision's download (``init_weights=False``) and gets its
-    weights from the checkpoint (``ctx_encoder.*``) or else from ``convnext_weights`` (a local
-    torchvision ``convnext_tiny`` file), and any ``torch.hub`` download during the build is a
-    named error. ``HF_HUB_OFFLINE`` is set for the process if unset."""
-    from unittest import mock
-
-    from .vggt import torch_load_state
-
-    repo, ckpt, da3 = check_paths(params)
+def import_track4world(repo: Path) -> Any:
+    """``track4world.nets.model`` from the checkout ``repo`` (its root and ``utils3d`` clone put
+    on ``sys.path``); an import from anywhere else is a ConfigError."""
     for p in (repo / "utils3d", repo):  # the README clones utils3d into the checkout's root
         if p.is_dir() and str(p) not in sys.path:
             sys.path.insert(0, str(p))
@@ -134,31 +124,54 @@ def load_track4world(params: Any, device: str) -> Any:
         import track4world.nets.model as t4w
     except ImportError as e:
         raise ConfigError(f"cannot import Track4World from {repo}: {e}; {SETUP}") from None
-    if not str(Path(t4w.__file__).resolve()).startswith(str(repo.resolve())):
+    if not str(Path(t4w.__file__).resolve()).startswith(str(Path(repo).resolve())):
         raise ConfigError(f"`track4world` was imported from {t4w.__file__}, not from the configured checkout {repo}")
-    config = json.loads((repo / "track4world" / "config" / "eval" / "v1.json").read_text())
-    hub_load = t4w.DepthAnything3.from_pretrained
-    convnext = t4w.ConvNeXt
+    return t4w
 
-    def from_local(_repo_id: str, *args: Any, **kwargs: Any) -> Any:
-        return hub_load(str(da3), *args, **kwargs)
+
+def build_track4world(t4w: Any, repo: Path, backbone: Any) -> Any:
+    """Upstream's ``Track4World(**v1.json, seqlen=16, use_3d=True, use_model="depthanythingv3")``
+    with no network: ``backbone(hub_name)`` replaces ``DepthAnything3.from_pretrained``, the
+    ConvNeXt context encoder is built without torchvision's download (``init_weights=False``;
+    its weights come later, from the checkpoint), and a ``torch.hub`` download is a named error."""
+    from unittest import mock
+
+    import torch
+
+    config = json.loads((Path(repo) / "track4world" / "config" / "eval" / "v1.json").read_text())
+    convnext = t4w.ConvNeXt
 
     def convnext_offline(*args: Any, **kwargs: Any) -> Any:
         kwargs["init_weights"] = False  # upstream passes True: torchvision's pretrained download
         return convnext(*args, **kwargs)
 
-    import torch
+    with (mock.patch.object(t4w.DepthAnything3, "from_pretrained", lambda name, *a, **k: backbone(name)),
+          mock.patch.object(t4w, "ConvNeXt", convnext_offline),
+          mock.patch.object(torch.hub, "load_state_dict_from_url", _no_hub("load_state_dict_from_url")),
+          mock.patch.object(torch.hub, "load", _no_hub("load")), mock.patch.object(torch.hub, "download_url_to_file", _no_hub("download_url_to_file"))):
+        return t4w.Track4World(**config["model"], seqlen=16, use_3d=True, use_model="depthanythingv3")
 
+
+def load_track4world(params: Any, device: str) -> Any:
+    """Upstream's ``load_model`` (demo.py) for the DA3 variant, from local paths only.
+
+    No network: the DA3 hub name is pointed at the local snapshot, the ConvNeXt context
+    encoder is built without torchvision's download and gets its weights from the checkpoint
+    (``ctx_encoder.*``) or else from ``convnext_weights`` (a local torchvision ``convnext_tiny``
+    file; neither: ``ConvNeXtWeightsMissing``), and any ``torch.hub`` download during the build
+    is a named error (``NetworkAccessAtLoad``). ``HF_HUB_OFFLINE`` is set if unset."""
+    from .vggt import torch_load_state
+
+    repo, ckpt, da3 = check_paths(params)
+    t4w = import_track4world(repo)
     try:
         sd = torch_load_state(ckpt)
     except Exception as e:  # noqa: BLE001
         raise ConfigError(f"Track4World checkpoint {ckpt} cannot be read as a torch state dict: {type(e).__name__}: {e}") from None
     if not isinstance(sd, dict) or not any(k.startswith("flow_aggregator3d.") for k in sd):
         raise ConfigError(f"{ckpt} is not a Track4World (DA3) checkpoint: no flow_aggregator3d weights")
-    with (mock.patch.object(t4w.DepthAnything3, "from_pretrained", from_local), mock.patch.object(t4w, "ConvNeXt", convnext_offline),
-          mock.patch.object(torch.hub, "load_state_dict_from_url", _no_hub("load_state_dict_from_url")),
-          mock.patch.object(torch.hub, "load", _no_hub("load")), mock.patch.object(torch.hub, "download_url_to_file", _no_hub("download_url_to_file"))):
-        model = t4w.Track4World(**config["model"], seqlen=16, use_3d=True, use_model="depthanythingv3")
+    hub_load = t4w.DepthAnything3.from_pretrained
+    model = build_track4world(t4w, repo, lambda _hub_name: hub_load(str(da3)))
     ctx_own = {k[len(CTX):]: v for k, v in model.state_dict().items() if k.startswith(CTX)}
     in_ckpt = [k for k in ctx_own if CTX + k in sd]
     if len(in_ckpt) < len(ctx_own):

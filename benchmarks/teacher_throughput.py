@@ -74,6 +74,12 @@ def build_model(kind: str) -> tuple[Any, int, str]:
     import torch
 
     torch.manual_seed(0)
+    if kind == "vggt-1b":  # the published VGGT-1B aggregator: Aggregator()'s defaults, random weights (no download)
+        from vggt.models.aggregator import Aggregator
+
+        agg = Aggregator().eval().requires_grad_(False)
+        n = sum(p.numel() for p in agg.parameters())
+        return agg, 2048, f"vggt Aggregator() = VGGT-1B's published config ({n / 1e6:.0f}M parameters, random weights) [real library]"
     if kind == "vggt-tiny" or (kind == "auto" and importlib.util.find_spec("vggt") is not None):
         from vggt.models.aggregator import Aggregator
 
@@ -108,11 +114,13 @@ def run(args: argparse.Namespace) -> dict[str, float]:
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    agg, dim, model_name = build_model(args.model)
+    agg, dim, model_name = args.built if getattr(args, "built", None) else build_model(args.model)
     params = VGGTTeacherParams(checkpoint=Path("unused"), batch_frames=args.batch, dtype=args.dtype, device=args.device)
     teacher = VGGTGeometryTeacher(params, model=SimpleNamespace(aggregator=agg), dim=dim)
     dev = teacher.device
     agg.to(dev)
+    if dev.startswith("cuda"):
+        torch.cuda.reset_peak_memory_stats()
     frames, labels = make_episode(args.frames, args.views, args.size, args.atoms)
     gm = teacher.grid_map(args.size, args.size)
     mats = gm.matrices()
@@ -167,7 +175,9 @@ def run(args: argparse.Namespace) -> dict[str, float]:
             fps_pure.append(timed(pure))
         fps_prep.append(timed(prepare_only))
     med = lambda v: float(np.median(v))  # noqa: E731
-    res = {"pure_forward_fps": med(fps_pure), "teacher_stage_fps": med(fps_whole), "prepare_only_fps": med(fps_prep), "atoms_fps": args.frames / med(atom_time)}
+    res = {"pure_forward_fps": med(fps_pure), "teacher_stage_fps": med(fps_whole), "prepare_only_fps": med(fps_prep), "atoms_fps": args.frames / med(atom_time),
+           "batch": args.batch, "frames": args.frames, "views": args.views, "size": args.size, "model": model_name, "device": dev, "precision": teacher.precision,
+           "peak_gpu_memory_gib": round(torch.cuda.max_memory_allocated() / 2**30, 3) if dev.startswith("cuda") else None}
     res["ratio"] = res["teacher_stage_fps"] / res["pure_forward_fps"]
     dev_name = torch.cuda.get_device_name(0) if dev.startswith("cuda") else f"CPU ({os.cpu_count()} cores, torch threads {torch.get_num_threads()})"
     print(f"device: {dev} = {dev_name}; precision {teacher.precision}")
@@ -177,8 +187,65 @@ def run(args: argparse.Namespace) -> dict[str, float]:
     print(f"teacher stage  : {res['teacher_stage_fps']:8.2f} frames/s (atom coverage, then run_teacher: prefetched prepare, forward, on-device atom sums)")
     print(f"atom coverage  : {res['atoms_fps']:8.2f} frames/s (serial, before run_teacher, as in the stage)")
     print(f"prepare alone  : {res['prepare_only_fps']:8.2f} frames/s (one thread, not overlapped)")
+    if res["peak_gpu_memory_gib"] is not None:
+        print(f"peak GPU memory: {res['peak_gpu_memory_gib']:.2f} GiB (batch {args.batch})")
     print(f"ratio          : {res['ratio']:.3f}  (teacher stage / pure forward; per repeat: "
           + ", ".join(f"{w / p:.3f}" for w, p in zip(fps_whole, fps_pure)) + ")")
+    return res
+
+
+def track4world_clip(args: argparse.Namespace) -> dict:
+    """Track4World at its released size (DA3-GIANT backbone built from its config, random
+    weights, from the checkout ``--track4world``): one clip of K+1 frames per call, as the
+    adapter runs it; seconds per clip, the backbone's share, peak GPU memory."""
+    import torch
+
+    from focal_prep.config import Track4WorldTeacherParams
+    from focal_prep.teachers.track4world import Track4WorldMotionTeacher, build_track4world, import_track4world
+
+    repo = Path(args.track4world)
+    t4w = import_track4world(repo)
+    torch.manual_seed(0)
+    model = build_track4world(t4w, repo, lambda _name: t4w.DepthAnything3(model_name=args.da3_model))
+    n = sum(p.numel() for p in model.parameters())
+    params = Track4WorldTeacherParams(repo=repo, checkpoint=Path("unused.pth"), da3_snapshot=Path("unused"), device=args.device)
+    teacher = Track4WorldMotionTeacher(params, model=model)
+    model.to(teacher.device).eval().requires_grad_(False)
+    cuda = teacher.device.startswith("cuda")
+    side = 640 if cuda else args.t4w_cpu_size  # the CPU proves the path at a reduced side (the grid check is skipped there)
+    x = torch.randn(args.clip_frames + 1, 3, side, side)
+    bb: list[float] = []
+    inner = model.backbone.inference_v2
+
+    def timed(*a, **k):
+        t = time.perf_counter()
+        r = inner(*a, **k)
+        if cuda:
+            torch.cuda.synchronize()
+        bb.append(time.perf_counter() - t)
+        return r
+
+    model.backbone.inference_v2 = timed
+    if cuda:
+        torch.cuda.reset_peak_memory_stats()
+    runs = []
+    for _ in range(args.repeats if cuda else 1):
+        t0 = time.perf_counter()
+        if side == 640:
+            teacher.forward(x)
+        else:
+            with torch.inference_mode():
+                model.get_fmaps(x.to(teacher.device), 1, x.shape[0], None, False)
+        if cuda:
+            torch.cuda.synchronize()
+        runs.append(time.perf_counter() - t0)
+    s_clip = float(np.median(runs))
+    res = {"model": f"Track4World DA3 ({args.da3_model}, {n / 1e6:.0f}M parameters, random weights) [real upstream code]",
+           "device": teacher.device, "precision": teacher.precision, "clip": list(x.shape), "seconds_per_clip": round(s_clip, 3),
+           "clips_per_s": round(1 / s_clip, 3), "backbone_share": round(float(np.median(bb[-len(runs):])) / s_clip, 3),
+           "peak_gpu_memory_gib": round(torch.cuda.max_memory_allocated() / 2**30, 3) if cuda else None}
+    print(f"track4world: {res['model']} on {res['device']} ({res['precision']}): clip {res['clip']}, {res['seconds_per_clip']} s/clip, "
+          f"backbone {res['backbone_share']:.0%}, peak GPU memory {res['peak_gpu_memory_gib']} GiB")
     return res
 
 
@@ -190,11 +257,32 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--atoms", type=int, default=4)
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--model", choices=["auto", "vggt-tiny", "small"], default="auto")
+    ap.add_argument("--model", choices=["auto", "vggt-1b", "vggt-tiny", "small", "none"], default="auto", help="vggt-1b: the published VGGT-1B aggregator, random weights (needs the vggt package)")
+    ap.add_argument("--batches", default="", help="comma-separated batch sizes to sweep (e.g. 1,2,3,4,5,6,7,8); default: --batch only")
+    ap.add_argument("--track4world", default="", metavar="CHECKOUT", help="also time Track4World at its released size from this checkout (random weights)")
+    ap.add_argument("--da3-model", default="da3-giant", help="DA3 config of the Track4World backbone (released: da3-giant)")
+    ap.add_argument("--clip-frames", type=int, default=10, help="K: a clip is K+1 frames")
+    ap.add_argument("--t4w-cpu-size", type=int, default=224, help="on the CPU: the clip's side (640 on a GPU)")
+    ap.add_argument("--json", default="", help="write every result to this JSON file")
     ap.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
     ap.add_argument("--dtype", choices=["auto", "bf16", "fp16", "fp32"], default="auto")
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
-    run(ap.parse_args(argv))
+    args = ap.parse_args(argv)
+    out: dict = {"vggt": [], "track4world": None}
+    sizes = [int(b) for b in args.batches.split(",") if b] or [args.batch]
+    if args.model != "none":
+        args.built = build_model(args.model)
+        for b in sizes:
+            args.batch = b
+            args.frames = max(args.frames, b)
+            out["vggt"].append(run(args))
+    if args.track4world:
+        out["track4world"] = track4world_clip(args)
+    if args.json:
+        import json
+
+        Path(args.json).write_text(json.dumps(out, indent=2))
+        print(f"wrote {args.json}")
 
 
 if __name__ == "__main__":

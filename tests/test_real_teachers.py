@@ -198,9 +198,14 @@ def test_track4world_loads_with_the_network_blocked(standins):
     _purge("track4world")
     sys.path.insert(0, str(standins["repo"]))
     try:
+        from unittest import mock
+
+        import torchvision.models.convnext as tv_convnext
+
         import track4world.nets.blocks as blocks
 
-        with NoNetwork() as net, pytest.raises(Exception):
+        # torchvision builds its 28M-parameter convnext_tiny before fetching the weights: a small module instead
+        with NoNetwork() as net, pytest.raises(Exception), mock.patch.object(tv_convnext, "ConvNeXt", lambda *a, **k: torch.nn.Linear(1, 1)):
             blocks.ConvNeXt([blocks.CNBlockConfig(4, 8, 1, True), blocks.CNBlockConfig(8, None, 1, False)], init_weights=True)
         assert net.attempts, "torchvision's pretrained download did not try to connect"
     finally:

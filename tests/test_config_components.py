@@ -133,8 +133,8 @@ def test_every_shipped_config_is_in_the_flat_form():
 def test_each_backend_config_holds_only_its_own_fields():
     from focal_prep.config import SimMaskParams, VGGTTeacherParams
 
-    assert set(SimMaskParams.model_fields) == {"source", "near_full_fraction", "sidecar"}
-    assert set(VGGTTeacherParams.model_fields) == {"kind", "mode", "batch_frames", "prepare_workers", "checkpoint", "dtype", "device", "resize"}
+    assert set(SimMaskParams.model_fields) == {"source", "near_full_fraction", "sidecar", "resources"}
+    assert set(VGGTTeacherParams.model_fields) == {"kind", "mode", "batch_frames", "prepare_workers", "checkpoint", "dtype", "device", "resize", "resources"}
     assert SimMaskParams(sidecar=Path("s")).own_params() == {"sidecar": "s"}
     for registry in COMPONENTS:
         for name, b in registry.backends.items():

@@ -45,7 +45,8 @@ class MotionStage(BackendStage):
     def run(self, ctx: UnitContext) -> dict[str, Any]:
         ep = ctx.episode
         assert ep is not None
-        teacher = make_motion_teacher(with_resolved_paths(ctx.config.stages.motion.teacher, ctx.config))  # built once per worker process
+        tp = ctx.config.stages.motion.teacher
+        teacher = make_motion_teacher(with_resolved_paths(tp, ctx.config))  # built once per worker process
         check_precision(teacher, ctx.params["teacher"], self.field_path)
         view, H, K = ctx.params["view"], ctx.params["horizon"], ctx.params["clip_frames"]
         masks = read_masks(ctx.upstream["masks"])
@@ -65,6 +66,7 @@ class MotionStage(BackendStage):
             episode=ep.episode_index,
             what="motion teacher features",
             expand=lambda f: f[None, None],  # [P, D] -> [B=1, V=1, P, D]
+            workers=tp.prepare_workers,
         )
         res = _with_incomplete_anchors(res, atoms, complete, teacher.dim)
         res.save(ctx.out_dir / ATOMS_FILE)

@@ -419,7 +419,7 @@ class Track4WorldTeacherParams(MotionTeacherCommon):
 MOTION_TEACHERS = Registry("motion teacher", "kind", {
     "dis-flow-reference": Backend(DISFlowTeacherParams, "focal_prep.teachers.reference:DISFlowMotionTeacher",
                                   libraries=("cv2", "pillow"), resources={"cpus": 2}),
-    "track4world": Backend(Track4WorldTeacherParams, "focal_prep.teachers.track4world:Track4WorldMotionTeacher", extra="track4world",
+    "track4world": Backend(Track4WorldTeacherParams, "focal_prep.teachers.track4world:Track4WorldMotionTeacher",
                            libraries=("torch", "cv2"), resources=lambda p: {"gpus": _on_gpu(p), "cpus": 2, "memory_gb": 16}),
 }, default="dis-flow-reference")
 MotionTeacherParams = MOTION_TEACHERS.field_type()

@@ -249,11 +249,11 @@ def build_plan(
         (out_root / "cache").mkdir(parents=True, exist_ok=True)
     except (FileExistsError, NotADirectoryError, PermissionError, OSError) as e:
         raise ConfigError(f"{config.source_path}: output_root {out_root} cannot be a folder here: {e.strerror or e}") from None
+    if all_episodes is None:
+        all_episodes = source_for(config).episodes()
     if "release" in selected and config.stages.release is None:
         raise ConfigError(f"{config.source_path}: stages.release: no release configured (give it a name and a version, "
                           "e.g. `release: {name: my-dataset, version: '1'}`), or run `--until stats`")
-    if all_episodes is None:
-        all_episodes = source_for(config).episodes()
     check_named_episodes(config, all_episodes)
     chosen = all_episodes
     if episodes is not None:

@@ -320,6 +320,10 @@ def build_parser() -> argparse.ArgumentParser:
     rv.add_argument("--ground-truth", help="manual annotation file to compare with (the demos: demo/<name>/ground_truth.json)")
     rv.add_argument("--tolerance", type=int, default=3, help="QA: frames counted as agreeing")
     rv.add_argument("--json", action="store_true")
+    rv.add_argument("--serve", action="store_true", help="serve the review page (episode list, episode pages, decisions) on --host:--port")
+    rv.add_argument("--host", default="127.0.0.1", help="--serve: address to listen on (default loopback; any other needs --token)")
+    rv.add_argument("--port", type=int, default=8765, help="--serve: port (default 8765; 0: any free port)")
+    rv.add_argument("--token", help="--serve: every request must carry this token (or set $FOCAL_PREP_REVIEW_TOKEN)")
     rv.set_defaults(func=cmd_review)
 
     d = sub.add_parser("demo", help="generate a demo dataset: robosuite (simulator, needs the sim extra) or synthetic (drawn, for tests)")

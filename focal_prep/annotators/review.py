@@ -12,6 +12,12 @@ The annotate stage fingerprints each episode with *its own* entry only (``review
 edit to episode 3 re-runs annotate for episode 3 alone (its VLM answer comes from the response
 cache) and, downstream, re-pools only that episode.
 
+Writers (the command line, the review page) change one entry at a time under a lock beside the
+file (``review.json.lock``), so two writers never lose each other's episodes. An edit may carry
+the version of the entry it was made on (``entry_version``: a hash of its content); when the
+entry has changed since, ``write_review_entry`` refuses it (``StaleDecision``) instead of
+overwriting someone else's decision.
+
 QA (``qa_report``): boundary error in frames against a reference (ground truth, or the
 gripper-events heuristic when a dataset has none), per episode and in total. Pure math; the
 CLI (``review_command``) does the I/O.
@@ -20,7 +26,10 @@ CLI (``review_command``) does the I/O.
 from __future__ import annotations
 
 import copy
+import fcntl
+import hashlib
 import json
+from contextlib import contextmanager
 from dataclasses import replace
 from functools import lru_cache
 from pathlib import Path
@@ -30,8 +39,8 @@ import numpy as np
 
 from ..atomic import write_json_atomic
 from ..config import TaskSpec
-from ..errors import DataError
-from .base import AnnotationRecord, build_subtasks, validate_record
+from ..errors import DataError, FocalPrepError
+from .base import AnnotationRecord, Subtask, build_subtasks, validate_record
 
 FORMAT = "focal-prep/review@1"
 DECISIONS = ("accept", "reject", "edit")
@@ -44,12 +53,17 @@ def read_review(path: Path) -> dict[str, Any]:
     if not path.exists():
         return {"format": FORMAT, "episodes": {}}
     st = path.stat()
-    return _read_review(str(path.resolve()), st.st_size, st.st_mtime_ns)
+    # the inode too: an atomic rewrite is a new file, and two rewrites of equal size within one
+    # coarse mtime tick would otherwise read as the same version
+    return _read_review(str(path.resolve()), st.st_size, st.st_mtime_ns, st.st_ino)
 
 
 @lru_cache(maxsize=16)
-def _read_review(path_s: str, size: int, mtime_ns: int) -> dict[str, Any]:
-    path = Path(path_s)
+def _read_review(path_s: str, size: int, mtime_ns: int, ino: int = 0) -> dict[str, Any]:
+    return _parse_review(Path(path_s))
+
+
+def _parse_review(path: Path) -> dict[str, Any]:
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError, IsADirectoryError) as e:
@@ -102,19 +116,77 @@ def apply_review(record: AnnotationRecord, entry: dict[str, Any] | None, task: T
     return edited
 
 
-def write_review_entry(path: Path, episode_index: int, entry: dict[str, Any] | None) -> dict[str, Any]:
-    """Set (or with None remove) one episode's entry; the file is rewritten atomically."""
-    data = read_review(path)
-    eps = copy.deepcopy(data["episodes"])
+class StaleDecision(FocalPrepError):
+    """An edit made on a version of the episode's entry that has changed since (another tab,
+    another reviewer, the command line). Nothing was written."""
+
+    def __init__(self, path: Path, episode_index: int, expected: str, current: dict[str, Any] | None) -> None:
+        self.episode_index, self.expected, self.current = episode_index, expected, current
+        self.current_version = entry_version(current)
+        now = f"it is now {describe_entry(current)}"
+        super().__init__(f"{path}: episode {episode_index} was changed by someone else since this edit was made ({now}); "
+                         f"nothing was written: reload the episode and make the edit again")
+
+
+def entry_version(entry: dict[str, Any] | None) -> str:
+    """The version of one episode's entry: a short hash of its content ("none" without one).
+    Content, not a counter, so that it never enters the entry (and so the fingerprint)."""
     if entry is None:
-        eps.pop(str(episode_index), None)
-    else:
-        if entry.get("decision") not in DECISIONS:
-            raise DataError(f"decision must be one of {list(DECISIONS)}", file=str(path), episode=episode_index)
-        eps[str(episode_index)] = entry
-    data = {"format": FORMAT, "episodes": dict(sorted(eps.items(), key=lambda kv: int(kv[0])))}
-    write_json_atomic(path, data)
+        return "none"
+    return hashlib.sha256(json.dumps(entry, sort_keys=True, separators=(",", ":")).encode()).hexdigest()[:16]
+
+
+def describe_entry(entry: dict[str, Any] | None) -> str:
+    if entry is None:
+        return "undecided"
+    if entry["decision"] == "edit":
+        return f"edit with starts {entry.get('starts')}"
+    return entry["decision"]
+
+
+@contextmanager
+def review_lock(path: Path):
+    """An exclusive lock on the review file's sibling ``<name>.lock`` (flock: released when the
+    process dies, so a crash never leaves it held)."""
+    path = Path(path)
+    lock = path.with_name(path.name + ".lock")
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    with open(lock, "a+b") as f:
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+
+
+def write_review_entry(path: Path, episode_index: int, entry: dict[str, Any] | None, expected_version: str | None = None) -> dict[str, Any]:
+    """Set (or with None remove) one episode's entry; the file is rewritten atomically, under
+    the lock. With ``expected_version``, refuse (``StaleDecision``) unless the entry is still
+    the one the edit was made on."""
+    path = Path(path)
+    if entry is not None and entry.get("decision") not in DECISIONS:
+        raise DataError(f"decision must be one of {list(DECISIONS)}", file=str(path), episode=episode_index)
+    with review_lock(path):
+        data = _parse_review(path) if path.exists() else {"format": FORMAT, "episodes": {}}  # fresh: never a cached parse
+        eps = copy.deepcopy(data["episodes"])
+        current = eps.get(str(episode_index))
+        if expected_version is not None and entry_version(current) != expected_version:
+            raise StaleDecision(path, episode_index, expected_version, current)
+        if entry is None:
+            eps.pop(str(episode_index), None)
+        else:
+            eps[str(episode_index)] = entry
+        data = {"format": FORMAT, "episodes": dict(sorted(eps.items(), key=lambda kv: int(kv[0])))}
+        write_json_atomic(path, data)
     return data
+
+
+def check_edit(entry: dict[str, Any], task: TaskSpec, episode_index: int, length: int) -> None:
+    """An edit is validated when it is made, like the annotation it replaces (it would otherwise
+    fail on the next run): as many starts as the task has subtasks, increasing from 0, inside
+    the episode, entities among the task's. Raises a DataError naming the episode."""
+    placeholder = AnnotationRecord(episode_index, task.task, length, [Subtask(i, s.description, 0, 0, list(s.entities)) for i, s in enumerate(task.subtasks)], {})
+    apply_review(placeholder, entry, task, file=None)
 
 
 # ----------------------------------------------------------------------------- QA (pure)

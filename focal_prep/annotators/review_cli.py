@@ -16,6 +16,19 @@ from ..errors import ConfigError
 from .base import AnnotationRecord
 
 
+def unit_output(plan: Any, stage: str, episode: int, filename: str) -> tuple[Path, bool] | None:
+    """(the unit folder holding ``filename`` for this episode, stale?): the current
+    fingerprint's, else the newest earlier one (stale: the config or a decision changed since),
+    else None (the stage never ran for it)."""
+    u = plan.unit(stage, episode)
+    d = plan.store.unit_dir(stage, u.unit, u.fingerprint)
+    if (d / filename).exists():
+        return d, False
+    parent = plan.store.unit_parent(stage, u.unit)
+    older = sorted((p for p in parent.glob(f"*/{filename}") if not p.parent.name.startswith(".")), key=lambda p: p.stat().st_mtime) if parent.exists() else []
+    return (older[-1].parent, True) if older else None
+
+
 def load_annotations(cfg: RunConfig) -> dict[int, tuple[AnnotationRecord, bool]]:
     """episode -> (its annotation record, stale?) from the unit store."""
     from ..engine import build_plan
@@ -25,14 +38,9 @@ def load_annotations(cfg: RunConfig) -> dict[int, tuple[AnnotationRecord, bool]]
     assert plan.store is not None
     out: dict[int, tuple[AnnotationRecord, bool]] = {}
     for u in plan.units.get("annotate", []):
-        d = plan.store.unit_dir("annotate", u.unit, u.fingerprint)
-        if (d / ANNOTATION_FILE).exists():
-            out[u.episode] = (read_annotation(d), False)
-            continue
-        parent = plan.store.unit_parent("annotate", u.unit)
-        older = sorted((p for p in parent.glob(f"*/{ANNOTATION_FILE}") if not p.parent.name.startswith(".")), key=lambda p: p.stat().st_mtime) if parent.exists() else []
-        if older:
-            out[u.episode] = (read_annotation(older[-1].parent), True)
+        found = unit_output(plan, "annotate", u.episode, ANNOTATION_FILE)
+        if found is not None:
+            out[u.episode] = (read_annotation(found[0]), found[1])
     return out
 
 
@@ -57,19 +65,14 @@ def _parse_starts(text: str) -> list[int]:
 
 
 def _check_edit(cfg: RunConfig, episode: int, entry: dict[str, Any]) -> None:
-    """An edit is validated now, like the annotation it replaces (it would otherwise fail on
-    the next run): as many starts as the task has subtasks, increasing from 0, inside the
-    episode, entities among the task's."""
+    """The edit is validated now (``review.check_edit``), not on the next run."""
     from ..errors import DataError
     from ..stages.common import task_spec_for
-    from .base import Subtask
-    from .review import apply_review
+    from .review import check_edit
 
     ep = _episode(cfg, episode)
-    task = task_spec_for(cfg, ep)
-    placeholder = AnnotationRecord(episode, task.task, ep.length, [Subtask(i, s.description, 0, 0, list(s.entities)) for i, s in enumerate(task.subtasks)], {})
     try:
-        apply_review(placeholder, entry, task, file=None)
+        check_edit(entry, task_spec_for(cfg, ep), episode, ep.length)
     except DataError as e:
         raise ConfigError(f"--edit-starts/--edit-entities for episode {episode}: {e.bare_message}") from None
 
@@ -115,6 +118,8 @@ def _line(ep: int, rec: AnnotationRecord, stale: bool) -> str:
 
 
 def review_command(args: Any) -> int:
+    if getattr(args, "serve", False):
+        return _serve(args)
     cfg = load_run_config(args.config)
     p = cfg.stages.annotate
     if p is None:
@@ -171,6 +176,31 @@ def review_command(args: Any) -> int:
     n_unrev = sum(r.review_state == "unreviewed" for r, _ in anns.values())
     print(f"{len(anns)} episodes annotated: {n_flag} flagged, {n_unrev} unreviewed" + (f"; review file {review_path}" if review_path else ""))
     return 0
+
+
+def _serve(args: Any) -> int:
+    """``--serve``: the review page (focal_prep.review_app); decisions go to the same file."""
+    import os
+
+    clash = [f for f, on in (("--accept", args.accept), ("--reject", args.reject), ("--edit-starts", args.edit_starts), ("--qa", args.qa),
+                             ("--sheets", args.sheets), ("--json", args.json), ("--episode", args.episode is not None)) if on]
+    if clash:
+        raise ConfigError(f"--serve does not combine with {', '.join(clash)}: the page lists every episode and makes the decisions itself")
+    if not 0 <= args.port <= 65535:
+        raise ConfigError(f"--port must be 0..65535 (got {args.port})")
+    from ..review_app.server import TOKEN_ENV, check_bind
+
+    token = args.token or os.environ.get(TOKEN_ENV) or None
+    check_bind(args.host, token)  # before the dataset is opened
+    try:
+        import starlette  # noqa: F401
+        import uvicorn  # noqa: F401
+    except ImportError as e:
+        raise ConfigError(f"the review page needs the `review` extra: pip install 'focal-prep[review]' ({e})") from None
+    from ..review_app.server import serve
+
+    cfg = load_run_config(args.config)
+    return serve(cfg, host=args.host, port=args.port, token=token, ground_truth=args.ground_truth, tolerance=args.tolerance, verbose=args.verbose > 0)
 
 
 def _write_sheets(cfg: RunConfig, anns: dict[int, tuple[AnnotationRecord, bool]], only: int | None) -> None:

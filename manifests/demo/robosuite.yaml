@@ -17,6 +17,8 @@ stages:
   annotate:
     annotator: manual              # the scripted phases' ground truth; try `gripper-events` too
     path: ../../demo/robosuite/ground_truth.json
+    review: ../../out/demo/review.json   # decisions of `focal-prep review` (--serve: the review page); for a real
+                                      # dataset keep it beside its config, under version control
   masks:
     source: sim
     sidecar: ../../demo/robosuite/sidecar

@@ -17,6 +17,8 @@ stages:
   annotate:
     annotator: manual
     path: ../../demo/synthetic/ground_truth.json
+    review: ../../out/synthetic/review.json   # decisions of `focal-prep review` (--serve: the review page); for a real
+                                      # dataset keep it beside its config, under version control
   masks:
     source: sim
     sidecar: ../../demo/synthetic/sidecar

@@ -93,6 +93,38 @@ class ReviewServer:
         return "".join(self.lines)
 
 
+class InProcessServer:
+    """The same app (``review_app.server.create_app``) on uvicorn in a thread of this process:
+    for tests that need the page, not the command line (which ReviewServer covers), without a
+    second interpreter's imports."""
+
+    def __init__(self, config: Path, ground_truth: Path | None = None, token: str | None = None) -> None:
+        import uvicorn
+
+        from focal_prep.config import load_run_config
+        from focal_prep.review_app.server import create_app, listen
+        from focal_prep.review_app.session import ReviewSession
+
+        self.session = ReviewSession(load_run_config(config), ground_truth=ground_truth)
+        self.sock = listen("127.0.0.1", 0)
+        self.port = self.sock.getsockname()[1]
+        self.url = f"http://127.0.0.1:{self.port}/"
+        app = create_app(self.session, token=token, port=self.port)
+        self.server = uvicorn.Server(uvicorn.Config(app, log_level="warning", access_log=False, lifespan="off"))
+        self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]}, daemon=True)
+        self.thread.start()
+        deadline = time.monotonic() + 60
+        while not self.server.started:
+            if time.monotonic() > deadline or not self.thread.is_alive():
+                raise RuntimeError("the in-process review server did not start")
+            time.sleep(0.02)
+
+    def stop(self) -> None:
+        self.server.should_exit = True
+        self.thread.join(timeout=15)
+        self.sock.close()
+
+
 def wait_until(page: Any, js: str, timeout_s: float = 60, poll_s: float = 0.01) -> Any:
     """Poll ``page.evaluate(js)`` until truthy (the page's CSP forbids wait_for_function's eval)."""
     deadline = time.monotonic() + timeout_s

@@ -29,7 +29,7 @@ import yaml
 
 from focal_prep.annotators.review import FORMAT, StaleDecision, entry_version, read_review, write_review_entry
 
-from .browser import NO_BROWSER_ENV, ReviewServer, launch_chromium, measure_episode, wait_until
+from .browser import NO_BROWSER_ENV, InProcessServer, ReviewServer, launch_chromium, measure_episode
 
 ROOT = Path(__file__).resolve().parents[1]
 TOKEN = "review-page-test-token-0123"
@@ -70,28 +70,49 @@ def synthetic_server(synthetic_run):
     srv.stop()
 
 
+GT_ROBOSUITE = {int(k): v for k, v in json.loads((ROOT / "demo/robosuite/ground_truth.json").read_text())["episodes"].items()}
+LENGTHS = {0: 130, 1: 64, 2: 119, 3: 65}
+
+
+def scripted_answer(body: dict, n: int) -> dict:
+    """A VLM answer for the robosuite demo: the ground truth one frame late (snapped back to the
+    gripper events), except episode 1, which names an entity the task lacks (flagged)."""
+    text = body["messages"][0]["content"][-1]["text"]
+    ep = next(e for e, n in LENGTHS.items() if f"frames 0 to {n - 1};" in text)
+    ents = lambda r: ["yellow_mug"] if ep == 1 and r["start"] else r["entities"]  # noqa: E731
+    return {"text": json.dumps({"subtasks": [{"index": i, "start": r["start"] + (1 if i else 0), "entities": ents(r)} for i, r in enumerate(GT_ROBOSUITE[ep])]})}
+
+
 @pytest.fixture(scope="session")
 def robosuite_run(tmp_path_factory) -> Path:
-    """The shipped robosuite demo's config with a private output root, run up to masks."""
+    """The shipped robosuite demo with a private output root, annotated by the VLM annotator
+    against a scripted loopback server (the page then shows its answers, repairs and a flagged
+    episode), run up to masks."""
+    pytest.importorskip("openai", reason="needs the vlm extra: pip install 'focal-prep[vlm]'")
     from focal_prep.config import load_run_config
     from focal_prep.engine import build_plan, run_plan
+
+    from .vlm_servers import ScriptedServer
 
     tmp = tmp_path_factory.mktemp("review_robosuite")
     raw = yaml.safe_load((ROOT / "manifests/demo/robosuite.yaml").read_text())
     raw["dataset"]["root"] = str(ROOT / "demo/robosuite/dataset")
     raw["tasks"] = str(ROOT / "manifests/demo/robosuite_tasks.yaml")
     raw["output_root"] = str(tmp / "out")
-    raw["stages"]["annotate"].update(path=str(ROOT / "demo/robosuite/ground_truth.json"), review=str(tmp / "review.json"))
     raw["stages"]["masks"]["sidecar"] = str(ROOT / "demo/robosuite/sidecar")
-    (tmp / "run.yaml").write_text(yaml.safe_dump(raw))
-    rep = run_plan(build_plan(load_run_config(tmp / "run.yaml"), until="masks"), progress=False)
+    with ScriptedServer(scripted_answer) as vlm:
+        raw["stages"]["annotate"] = {"annotator": "vlm", "model": "scripted", "base_url": vlm.url, "views": ["image"], "tile_size": 64,
+                                     "gripper": {}, "snap_tolerance_frames": 3, "max_retries": 0, "review": str(tmp / "review.json")}
+        (tmp / "run.yaml").write_text(yaml.safe_dump(raw))
+        rep = run_plan(build_plan(load_run_config(tmp / "run.yaml"), until="masks"), progress=False)
     assert rep.ok, rep.describe()
     return tmp / "run.yaml"
 
 
 @pytest.fixture(scope="session")
 def robosuite_server(robosuite_run):
-    srv = ReviewServer(robosuite_run, "--ground-truth", str(ROOT / "demo/robosuite/ground_truth.json"))
+    """In this process (the command line's own path is the synthetic server's)."""
+    srv = InProcessServer(robosuite_run, ground_truth=ROOT / "demo/robosuite/ground_truth.json")
     yield srv
     srv.stop()
 
@@ -162,7 +183,7 @@ def drag_boundary(page, boundary: int, to_frame: int, length: int, shift: bool =
     box = handle.bounding_box()
     track = page.locator("#track-annotation").bounding_box()
     x0, y = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
-    x1 = track["x"] + (to_frame + 0.5) / length * track["width"]
+    x1 = track["x"] + (to_frame + 0.25) / length * track["width"]  # a boundary sits at the left edge of its frame
     if shift:
         page.keyboard.down("Shift")
     page.mouse.move(x0, y)
@@ -315,11 +336,19 @@ def test_serving_beyond_loopback_needs_a_token(synthetic_run, tmp_path):
 # ----------------------------------------------------------------------------- the robosuite demo
 def test_robosuite_demo_page_latency_overlays_and_snapping(browser, robosuite_run, robosuite_server):
     srv = robosuite_server
-    # loopback without a token: only its own Host names are answered (no DNS rebinding)
+    # loopback without a token: only loopback names are answered in the Host header (any port:
+    # an ssh tunnel), never another site's name (DNS rebinding)
     assert request(srv.port, "GET", "/api/summary", {"Host": f"127.0.0.1:{srv.port}"})[0] == 200
+    assert request(srv.port, "GET", "/api/summary", {"Host": "localhost:9999"})[0] == 200
     assert request(srv.port, "GET", "/api/summary", {"Host": f"evil.example:{srv.port}"})[0] == 403
     page, errors = new_page(browser, srv)
     assert page.locator("#episodes tbody tr[data-episode]").count() == 4
+    flagged = page.locator('#episodes tbody tr[data-episode="1"]')
+    assert flagged.locator(".status-flagged").count() == 1 and "yellow_mug" in flagged.locator(".flag.bad").first.inner_text()
+    page.select_option("#f-status", "flagged")  # the filter: only the flagged episode is left
+    assert [r.get_attribute("data-episode") for r in page.locator("#episodes tbody tr[data-episode]").all()] == ["1"]
+    page.select_option("#f-status", "")
+
     strips = robosuite_run.parent / "out" / "review" / "strips" / "ep_000000"
     assert not strips.exists()
     cold = measure_episode(page, srv.url, 0, steps=20)
@@ -333,6 +362,13 @@ def test_robosuite_demo_page_latency_overlays_and_snapping(browser, robosuite_ru
           f"\n  scrub step (key press to frame and overlays painted): median {cold['scrub_median_ms']:.1f} ms, max {cold['scrub_max_ms']:.1f} ms "
           f"over 20 steps; after reload median {warm['scrub_median_ms']:.1f} ms")
 
+    # the VLM's answer, its repairs (snapped to gripper events) and validation, ground truth beside it
+    d = page.evaluate("Page.d")
+    assert d["annotation"]["annotator"]["kind"] == "vlm" and d["shown"]["starts"] == [0, 22, 57, 82]
+    assert page.locator("#repairs li").count() == 3 and "snapped to the gripper event at frame 22" in page.locator("#repairs").inner_text()
+    assert "attempt 1" in page.locator("#annotator-panel pre").last.inner_text()
+    assert page.locator("#track-gt .seg").count() == 4 and "errors (annotation − ground truth): -2, -2, -1" in page.locator("#gt-panel").inner_text()
+
     # overlays: masks on at the current frame, relevance dims what the current subtask does not involve
     alpha = "Page.views[0].ctx.getImageData(0, 0, Page.views[0].width, Page.views[0].height).data.filter((_, i) => i % 4 === 3)"
     page.check('input[name="scope"][value="none"]')
@@ -345,15 +381,19 @@ def test_robosuite_demo_page_latency_overlays_and_snapping(browser, robosuite_ru
     assert page.evaluate(f"{alpha}.filter(a => a > 0).length") == 0 < dimmed_subtask  # full: nothing outside
     page.check('input[name="scope"][value="subtask"]')
 
-    # snapping: gripper events of episode 0 settle at frames 22, 57, 82, 117 (and 6, before the first grasp)
-    d = page.evaluate("Page.d")
-    assert d["gripper"]["snap"] == [6, 22, 57, 82, 117] and d["shown"]["starts"] == [0, 24, 59, 83]
-    assert drag_boundary(page, 1, 20, d["length"]) == 22  # within 3 frames of the event: snapped
-    assert drag_boundary(page, 1, 28, d["length"], shift=True) in (27, 28, 29)  # Shift: free
+    # snapping: episode 0's gripper events settle at frames 6, 22, 57, 82, 117
+    assert d["gripper"]["snap"] == [6, 22, 57, 82, 117]
+    assert drag_boundary(page, 1, 30, d["length"]) == 30  # no event within 3 frames: where it was dropped
+    assert drag_boundary(page, 1, 20, d["length"]) == 22  # 2 frames from an event: snapped to it
+    assert drag_boundary(page, 1, 20, d["length"], shift=True) == 20  # Shift: free
     page.keyboard.press("z")
-    assert page.evaluate("Page.edit.starts") == [0, 24, 59, 83]
-    assert page.locator("#track-gt .seg").count() == 4 and "ground_truth.json" in page.locator("#gt-panel").inner_text()
-    assert "pick up the red cube" in page.locator("#annotator-panel pre").last.inner_text()  # the annotator's raw answer
+    assert page.evaluate("Page.edit.starts") == [0, 22, 57, 82]
+
+    page.goto(f"{srv.url}#/episode/1")  # the flagged episode: both attempts and their errors
+    page.wait_for_selector('body[data-ready="1"]', timeout=120_000)
+    assert page.locator("#status").inner_text() == "flagged"
+    raw = page.locator("#annotator-panel pre").last.inner_text()
+    assert "attempt 1" in raw and "yellow_mug" in raw and '"flagged": true' in page.locator("#annotator-panel pre").first.inner_text()
     assert not errors, errors
     page.context.close()
 

@@ -77,10 +77,16 @@ class Guard:
     """ASGI middleware: Host check (no token), token check (token), JSON-only same-origin
     writes, security headers on every response."""
 
-    def __init__(self, app: Any, token: str | None, port: int, cookie: str) -> None:
+    def __init__(self, app: Any, token: str | None, cookie: str) -> None:
         self.app, self.token, self.cookie = app, token, cookie
-        names = ["127.0.0.1", "localhost", "[::1]"]
-        self.hosts = None if token else {f"{n}:{port}" for n in names} | (set(names) if port == 80 else set())
+
+    def _host_ok(self, host: str) -> bool:
+        """Without a token, only a loopback name may be in the Host header (any port: an ssh
+        tunnel forwards another one); a page served from another name (DNS rebinding) is refused."""
+        if self.token is not None:
+            return True
+        name = host.rsplit(":", 1)[0] if not host.endswith("]") else host
+        return name.strip("[]") in ("127.0.0.1", "localhost", "::1")
 
     def _token_ok(self, given: str | None) -> bool:
         return given is not None and self.token is not None and hmac.compare_digest(given.encode(), self.token.encode())
@@ -90,7 +96,7 @@ class Guard:
             return await self.app(scope, receive, send)
         headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers", [])}
         host = headers.get("host", "")
-        if self.hosts is not None and host not in self.hosts:
+        if not self._host_ok(host):
             return await _plain(send, 403, f"unexpected Host header {host!r}: open the page at the address focal-prep review printed")
         if self.token is not None:
             query = parse_qs(scope.get("query_string", b"").decode("latin-1"))
@@ -210,7 +216,7 @@ def create_app(session: ReviewSession, token: str | None = None, port: int = 0) 
     handlers = {StaleDecision: error(409), Busy: error(409), NotFound: error(404), RequestError: error(400), FocalPrepError: error(400)}
     gzip = Middleware(GZipMiddleware, minimum_size=1024, exclude_content_types=("image/jpeg", STRIP_MEDIA_TYPE))  # JPEGs are compressed already
     app = Starlette(routes=routes, middleware=[gzip], exception_handlers=handlers)
-    return Guard(app, token, port, cookie=f"focal_prep_review_{port}")
+    return Guard(app, token, cookie=f"focal_prep_review_{port}")
 
 
 async def _json_body(request: Any) -> dict[str, Any]:

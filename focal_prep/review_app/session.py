@@ -368,21 +368,20 @@ class ReviewSession:
                 "plan": self.episode_plan(index)}
 
     def episode_plan(self, index: int) -> dict[str, Any]:
-        """What `focal-prep run` would now do: for this episode (`--episodes N`: its units,
-        what the page's run button runs) and for the whole dataset (every stage's counts, and
-        any other episode's units that would run)."""
+        """What `focal-prep run` would now do: this episode's units (what `--episodes N` and
+        the page's run button run), any other episode's units, and the dataset-level stages,
+        all from one plan of the whole dataset (an episode's fingerprints are the same in both)."""
         from ..engine import build_plan
 
         self.episode(index)
-        one = build_plan(self.cfg, episodes=[index], all_episodes=self.episode_list)
         full = build_plan(self.cfg, all_episodes=self.episode_list)
         units = [{"stage": u.stage, "unit": u.unit, "status": u.status, "reason": u.reason}
-                 for s in one.selected for u in one.units[s] if u.status not in ("cached", "skipped")]
+                 for s in full.selected for u in full.units[s] if u.episode == index and u.status not in ("cached", "skipped")]
         others = [{"stage": u.stage, "unit": u.unit, "episode": u.episode, "reason": u.reason}
                   for s in full.selected for u in full.units[s] if u.status == "run" and u.episode is not None and u.episode != index]
         dataset = {s: full.counts(s) for s in full.selected if full.spec(s).unit != "episode"}
         return {"episode": index, "command": f"focal-prep run {self.cfg.source_path} --episodes {index}", "units": units,
-                "stages": sorted({u["stage"] for u in units}), "other_episodes": others[:50], "other_episodes_total": len(others),
+                "stages": list(dict.fromkeys(u["stage"] for u in units)), "other_episodes": others[:50], "other_episodes_total": len(others),
                 "dataset_stages": dataset, "full_command": f"focal-prep run {self.cfg.source_path}"}
 
 
@@ -428,7 +427,7 @@ class RunJobs:
         except FocalPrepError as e:
             result = {"state": "failed", "ok": False, "summary": f"error: {e}"}
         except Exception as e:  # noqa: BLE001 - a bug: said in one line, the server goes on
-            result = {"state": "failed", "ok": False, "summary": f"error: {type(e).__name__}: {e} (unexpected: run `{job['command']} --debug` for the traceback)"}
+            result = {"state": "failed", "ok": False, "summary": f"error: {type(e).__name__}: {e} (unexpected: `focal-prep --debug {job['command'].removeprefix('focal-prep ')}` shows the traceback)"}
         s.invalidate()
         with self._lock:
             job.update(result, finished=time.time())

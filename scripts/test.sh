@@ -7,7 +7,7 @@
 export FOCAL_PREP_EXTRAS=${FOCAL_PREP_EXTRAS:-test,sim,replay,vlm,segment,vggt,ray,review}
 apt_missing=()
 ldconfig -p 2>/dev/null | grep -q libOSMesa || apt_missing+=(libosmesa6)
-[ -x "${FOCAL_PREP_CHROMIUM:-/usr/bin/chromium}" ] || [ "${FOCAL_PREP_NO_BROWSER:-0}" = 1 ] || apt_missing+=(chromium)
+[ -x "${FOCAL_PREP_CHROMIUM:-/usr/bin/chromium}" ] || [ "${FOCAL_PREP_NO_BROWSER:-0}" = 1 ] || apt_missing+=(chromium fonts-liberation)
 if [ ${#apt_missing[@]} -gt 0 ]; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
     apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${apt_missing[@]}" >/dev/null

@@ -74,6 +74,18 @@ function statusClass(s) { return "badge status-" + String(s).replace(/\s+/g, "-"
 function editing(ev) { const t = ev.target; return t && (t.tagName === "TEXTAREA" || (t.tagName === "INPUT" && t.type !== "checkbox" && t.type !== "radio" && t.type !== "range") || t.tagName === "SELECT"); }
 function subtaskOf(starts, t) { let i = 0; while (i + 1 < starts.length && starts[i + 1] <= t) i++; return i; }
 function sameJSON(a, b) { return JSON.stringify(a) === JSON.stringify(b); }
+// indented JSON with arrays of plain values kept on one line (boundaries, events, entities)
+function pretty(v, ind = "") {
+  if (Array.isArray(v)) {
+    if (v.every((x) => x === null || typeof x !== "object")) return JSON.stringify(v);
+    return v.length ? "[\n" + v.map((x) => ind + "  " + pretty(x, ind + "  ")).join(",\n") + "\n" + ind + "]" : "[]";
+  }
+  if (v && typeof v === "object") {
+    const ks = Object.keys(v);
+    return ks.length ? "{\n" + ks.map((k) => ind + "  " + JSON.stringify(k) + ": " + pretty(v[k], ind + "  ")).join(",\n") + "\n" + ind + "}" : "{}";
+  }
+  return JSON.stringify(v);
+}
 
 // ---------------------------------------------------------------------------- router
 let teardown = null;
@@ -272,7 +284,7 @@ class EpisodePage {
     if (!d.masks.available) notes.push(d.masks.note);
 
     this.views = d.views.map((v) => {
-      const scale = Math.max(1, Math.min(3, Math.floor(360 / Math.max(v.width, v.height)) || 1));
+      const scale = Math.max(1, Math.min(3, Math.floor(400 / Math.max(v.width, v.height)) || 1));
       const picture = h("canvas", { class: "frame", width: v.width, height: v.height, dataset: { view: v.name, frame: "" }, role: "img", "aria-label": `${v.name} frame` });
       const canvas = h("canvas", { class: "overlay", width: v.width, height: v.height });
       const wrap = h("div", { class: "frame-wrap", style: { width: v.width * scale + "px", height: v.height * scale + "px" } }, picture, canvas);
@@ -340,10 +352,10 @@ class EpisodePage {
 
   panels() {
     const d = this.d, a = d.annotation;
-    const pre = (obj) => h("pre", {}, typeof obj === "string" ? obj : JSON.stringify(obj, null, 2));
+    const pre = (obj) => h("pre", {}, typeof obj === "string" ? obj : pretty(obj));
     const annot = h("details", { open: true, id: "annotator-panel" }, h("summary", {}, "Annotator output"),
       a ? [
-        h("div", { class: "wrap" }, "annotator: ", h("code", {}, JSON.stringify(a.annotator))),
+        h("div", { class: "wrap" }, "annotator: ", h("code", {}, JSON.stringify(a.annotator).replace(/,"/g, ', "'))),
         h("div", {}, "review state (stored): ", a.review_state, a.stale ? " (stale)" : ""),
         h("h3", {}, "Validation"), pre(a.validation),
         h("h3", {}, "Repairs"), a.repairs.length ? h("ul", { id: "repairs" }, a.repairs.map((r) => h("li", {}, r))) : h("p", { class: "muted" }, "none"),
@@ -367,7 +379,7 @@ class EpisodePage {
     if (raw === null || raw === undefined) return "(none)";
     if (raw.attempts) return raw.attempts.map((t, i) => `attempt ${i + 1}` + (t.errors && t.errors.length ? ` — errors: ${t.errors.join("; ")}` : "") +
       (t.repairs && t.repairs.length ? ` — repairs: ${t.repairs.join("; ")}` : "") + `\n${t.text}`).join("\n\n") + (raw.frames ? `\n\nsampled frames: ${raw.frames.join(", ")}` : "");
-    return JSON.stringify(raw, null, 2);
+    return pretty(raw);
   }
 
   // ------------------------------------------------------------------ timeline

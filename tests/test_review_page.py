@@ -226,6 +226,7 @@ def test_review_flow_in_the_browser(browser, synthetic_run, synthetic_server):
     assert json.loads(review_file.read_text()) == {"format": FORMAT, "episodes": {
         "1": {"decision": "edit", "starts": [0, new_start], "entities": [["cube", "box"], ["cube", "box"]]}}}
     assert page.locator("#status").inner_text() == "edited"
+    page.wait_for_selector("#plan-units li", timeout=120_000)  # the page asks for the dry-run plan after the decision
     shown = {li.get_attribute("data-stage") + " " + li.get_attribute("data-unit") for li in page.locator("#plan-units li").all()}
     assert shown == {"annotate ep_000001", "pool ep_000001"}
     # the command line agrees: annotate and pool of episode 1, the dataset-level stages, nothing else
@@ -241,6 +242,8 @@ def test_review_flow_in_the_browser(browser, synthetic_run, synthetic_server):
 
     rec, stale = load_annotations(load_run_config(synthetic_run))[1]
     assert not stale and rec.starts == [0, new_start] and rec.subtasks[0].entities == ["cube", "box"] and rec.review_state == "accepted"
+    code, out = cli("review", str(synthetic_run), "--episode", "1")  # the command line reads the page's decision
+    assert code == 0 and "review accepted (edit)" in out and f"frames {new_start:4d}-" in out
     assert page.locator("#status").inner_text() == "edited" and page.locator(".note-box").count() == 0
     page.click("#back")
     page.wait_for_selector('#episodes tbody tr[data-episode="1"] .status-edited')
@@ -269,6 +272,12 @@ def test_stale_edit_from_a_second_page_is_refused(browser, synthetic_run, synthe
         b.click("#banner button")  # reload: B now sees A's decision and may decide again
         b.wait_for_selector('body[data-ready="0"]', timeout=120_000)
         assert b.locator("#status").inner_text() == "rejected"
+        assert cli("review", str(synthetic_run), "--episode", "0", "--accept")[0] == 0  # the command line changes it meanwhile
+        b.click("#clear")
+        b.wait_for_selector("#message.error")
+        assert "now accept" in b.locator("#message").inner_text() and read_review(review_file)["episodes"]["0"] == {"decision": "accept"}
+        b.click("#banner button")
+        b.wait_for_selector('body[data-ready="0"]', timeout=120_000)
         b.click("#clear")
         b.wait_for_selector("#message.ok")
         assert "0" not in read_review(review_file)["episodes"]

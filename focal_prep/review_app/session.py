@@ -356,7 +356,8 @@ class ReviewSession:
 
     def decide(self, index: int, body: dict[str, Any]) -> dict[str, Any]:
         """Write one decision if the entry is still the version the page saw (else
-        StaleDecision, nothing written); return the new entry, its version and the plan."""
+        StaleDecision, nothing written); return the new entry and its version (the page asks
+        for the plan next: the answer does not wait for it)."""
         self.episode(index)
         base = body.get("base_version")
         if not isinstance(base, str) or not base:
@@ -364,8 +365,7 @@ class ReviewSession:
         entry = self._entry_from(index, body)
         write_review_entry(self.review_path, index, entry, expected_version=base)
         self.invalidate()
-        return {"entry": entry, "version": entry_version(entry), "status": STATUS_OF_DECISION[entry["decision"]] if entry else None,
-                "plan": self.episode_plan(index)}
+        return {"entry": entry, "version": entry_version(entry), "status": STATUS_OF_DECISION[entry["decision"]] if entry else None}
 
     def episode_plan(self, index: int) -> dict[str, Any]:
         """What `focal-prep run` would now do: this episode's units (what `--episodes N` and

@@ -589,7 +589,7 @@ class EpisodePage {
       this.refreshDirty();
       this.say("ok", what === "clear" ? `Decision cleared in ${d.review.file}.` : `Saved: episode ${this.index} → ${r.entry.decision}` +
         (r.entry.decision === "edit" ? ` (starts ${r.entry.starts.join(", ")})` : "") + ` in ${d.review.file}.`);
-      this.renderPlan(r.plan);
+      this.loadPlan();
       api("/api/summary").then(renderCounts).catch(() => {});
     } catch (e) {
       if (e.status === 409) {
@@ -602,8 +602,12 @@ class EpisodePage {
   }
 
   async loadPlan() {
-    this.planPanel.replaceChildren(h("h3", {}, "What a run would do"), h("p", { class: "muted" }, "planning…"));
-    try { this.renderPlan(await api(`/api/episodes/${this.index}/plan`)); } catch (e) { this.planPanel.append(h("p", {}, "Cannot plan: " + e.message)); }
+    const seq = (this.planSeq = (this.planSeq || 0) + 1);  // a later decision's plan wins
+    this.planPanel.replaceChildren(h("h3", {}, "What a run would do"), h("p", { class: "muted" }, "planning (focal-prep run --dry-run)…"));
+    try {
+      const p = await api(`/api/episodes/${this.index}/plan`);
+      if (seq === this.planSeq) this.renderPlan(p);
+    } catch (e) { if (seq === this.planSeq) this.planPanel.append(h("p", {}, "Cannot plan: " + e.message)); }
   }
 
   renderPlan(p) {

@@ -324,6 +324,14 @@ def test_token_and_path_escape_are_refused(synthetic_run, synthetic_server):
     code, _, body = request(port, "POST", "/api/episodes/0/decision", auth | {"Content-Type": "application/json"},
                             json.dumps({"decision": "edit", "starts": [0, 5, 999], "base_version": "none"}).encode())
     assert code == 400 and b"999" in body and b"episode 0" in body  # checked like `focal-prep review --edit-starts`
+    post = lambda path, raw: request(port, "POST", path, auth | {"Content-Type": "application/json"}, raw)  # noqa: E731
+    for raw, says in ((b"{not json", b"not JSON"), (b'{"decision": "accept"}', b"base_version"), (b'{"decision": "maybe", "base_version": "none"}', b"decision must be"),
+                      (b'{"decision": "edit", "starts": [0, true], "base_version": "none"}', b"list of frame indices"),
+                      (b'{"decision": "edit", "starts": [0, 20], "entities": [["cube"], ["spoon"]], "base_version": "none"}', b"spoon")):
+        code, _, body = post("/api/episodes/1/decision", raw)
+        assert code == 400 and says in body, (raw, body)
+    code, _, body = post("/api/episodes/99/decision", b'{"decision": "accept", "base_version": "none"}')
+    assert code == 404 and b"episode 99 is not in the dataset" in body
     assert read_review(synthetic_run.parent / "review.json") == before
 
 

@@ -183,12 +183,14 @@ class ReviewSession:
         return rec.review_state
 
     @staticmethod
-    def shown(rec: AnnotationRecord | None, entry: dict[str, Any] | None) -> tuple[list[int], list[list[str]]] | None:
-        """The boundaries and entities the next run gives: a pending edit's, else the record's."""
+    def shown(rec: AnnotationRecord | None, entry: dict[str, Any] | None, task: Any) -> tuple[list[int], list[list[str]]] | None:
+        """The boundaries and entities the next run gives: a pending edit's, else the record's
+        (None when there is neither, or when the record no longer fits the task manifest)."""
+        n = len(task.subtasks)
         if entry is not None and entry["decision"] == "edit":
-            ents = entry.get("entities") or ([s.entities for s in rec.subtasks] if rec else None)
-            return list(entry["starts"]), [list(e) for e in ents] if ents else []
-        if rec is None:
+            ents = entry.get("entities") or ([s.entities for s in rec.subtasks] if rec and len(rec.subtasks) == n else [s.entities for s in task.subtasks])
+            return list(entry["starts"]), [list(e) for e in ents]
+        if rec is None or len(rec.subtasks) != n:
             return None
         return rec.starts, [list(s.entities) for s in rec.subtasks]
 
@@ -212,7 +214,10 @@ class ReviewSession:
             i = ep.episode_index
             rec, stale = self._annotation(plan, i)
             entry = entries.get(str(i))
-            shown = self.shown(rec, entry)
+            try:
+                shown = self.shown(rec, entry, self.tasks.spec(ep))
+            except DataError:  # a task the manifest lacks: the run names it
+                shown = None
             masks = unit_output(plan, "masks", i, "qa.json")
             v = rec.validation if rec else {}
             if shown is not None:
@@ -266,7 +271,7 @@ class ReviewSession:
         rec, stale = self._annotation(plan, index)
         entry = self._entries().get(str(index))
         task = self.tasks.spec(ep)
-        shown = self.shown(rec, entry)
+        shown = self.shown(rec, entry, task)
         masks = unit_output(plan, "masks", index, MASKS_FILE)
         views = []
         for v in self.views:

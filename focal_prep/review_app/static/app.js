@@ -281,6 +281,7 @@ class EpisodePage {
     else if (a.stale) notes.push("This annotation is from an earlier configuration (stale): a run would recompute it.");
     if (a && d.review.entry && d.review.entry.decision !== "edit" && a.validation && a.validation.review === "edit")
       notes.push("The stored annotation comes from an earlier edit; the pending decision '" + d.review.entry.decision + "' restores the annotator's own boundaries on the next run.");
+    if (a && !d.shown) notes.push(`The stored annotation has ${a.subtasks.length} subtasks, the task manifest now ${d.manifest.length}: a run re-annotates it. The timeline shows even boundaries.`);
     if (!d.masks.available) notes.push(d.masks.note);
 
     this.views = d.views.map((v) => {

@@ -32,7 +32,7 @@ def unit_output(plan: Any, stage: str, episode: int, filename: str) -> tuple[Pat
 def load_annotations(cfg: RunConfig) -> dict[int, tuple[AnnotationRecord, bool]]:
     """episode -> (its annotation record, stale?) from the unit store."""
     from ..engine import build_plan
-    from ..stages.common import ANNOTATION_FILE, read_annotation
+    from ..stages.annotation_files import ANNOTATION_FILE, read_annotation
 
     plan = build_plan(cfg, until="annotate")
     assert plan.store is not None

@@ -26,7 +26,8 @@ from ..annotators.review import (DECISIONS, StaleDecision, boundary_errors, chec
 from ..annotators.review_cli import unit_output
 from ..config import GripperEventsParams, RunConfig, VLMAnnotatorParams
 from ..errors import ConfigError, DataError, FocalPrepError
-from ..stages.common import ANNOTATION_FILE, MASKS_FILE, TaskLookup, read_annotation, read_masks
+from ..stages.annotation_files import ANNOTATION_FILE, read_annotation
+from ..stages.common import MASKS_FILE, TaskLookup, read_masks
 from .media import StripCache, mask_planes, strip_size
 
 STATUS_OF_DECISION = {"accept": "accepted", "reject": "rejected", "edit": "edited"}

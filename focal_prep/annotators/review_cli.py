@@ -18,12 +18,14 @@ from .base import AnnotationRecord
 
 def unit_output(plan: Any, stage: str, episode: int, filename: str) -> tuple[Path, bool] | None:
     """(the unit folder holding ``filename`` for this episode, stale?): the current
-    fingerprint's, else the newest earlier one (stale: the config or a decision changed since),
-    else None (the stage never ran for it)."""
+    fingerprint's, else the newest earlier one (stale: the config, a decision or an upstream
+    output changed since, or its upstream has yet to run, so that its fingerprint is not known
+    yet), else None (the stage never ran for it)."""
     u = plan.unit(stage, episode)
-    d = plan.store.unit_dir(stage, u.unit, u.fingerprint)
-    if (d / filename).exists():
-        return d, False
+    if u.fingerprint:  # "" while pending on upstream units
+        d = plan.store.unit_dir(stage, u.unit, u.fingerprint)
+        if (d / filename).exists():
+            return d, False
     parent = plan.store.unit_parent(stage, u.unit)
     older = sorted((p for p in parent.glob(f"*/{filename}") if not p.parent.name.startswith(".")), key=lambda p: p.stat().st_mtime) if parent.exists() else []
     return (older[-1].parent, True) if older else None

@@ -39,12 +39,11 @@ def _unit_dirs(cfg: RunConfig, episode: int) -> dict[str, Path]:
     out = {}
     for stage in plan.selected:
         u = plan.units[stage][0]
-        d = plan.store.unit_dir(stage, u.unit, u.fingerprint)  # type: ignore[union-attr]
-        if u.status != "cached":
+        if u.status != "cached":  # (a unit pending on its upstream has no fingerprint, so no folder, yet)
             if stage in ("ingest", "annotate", "masks"):
                 raise FocalPrepError(f"episode {episode}: stage {stage} has not run for the current config ({u.reason}); run `focal-prep run {cfg.source_path} --until masks` first")
             continue
-        out[stage] = d
+        out[stage] = plan.store.unit_dir(stage, u.unit, u.fingerprint)  # type: ignore[union-attr]
     return out
 
 

@@ -105,3 +105,16 @@ def test_ground_truth_beside_the_annotators_boundaries(demo_release, tmp_path):
     texts = [t for rb in data["/episode_0/log/provenance"] for c in rb.schema.names if "text" in c.lower()
              for t in rb.column(rb.schema.names.index(c)).to_pylist() if "ground truth" in str(t)]
     assert texts and "error (frames) [-3" in str(texts[0])
+
+
+def test_a_run_up_to_masks_only(demo_copy, tmp_path):
+    """Teachers not run yet: pool is pending on them (no fingerprint), and the recording has
+    images, masks and boundaries without targets instead of failing."""
+    from focal_prep.engine import build_plan, run_plan
+
+    cfg = load_run_config(demo_copy())
+    assert run_plan(build_plan(cfg, until="masks", episodes=[1]), progress=False).ok
+    out = tmp_path / "ep1.rrd"
+    write_recording(cfg, [1], out)
+    data = read_rrd(out)
+    assert "/episode_1/image/masks/cube" in data and not any(k.startswith("/episode_1/targets") for k in data)

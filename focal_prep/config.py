@@ -220,24 +220,41 @@ class SimMaskParams(MasksCommon):
 class ReplayAlignmentParams(Strict):
     view: str | None = Field(None, description="View whose RGB is re-rendered and compared (default: the first camera).")
     offset: int = Field(0, description="Known shift: dataset frame t shows state t + offset. A measured shift other than this refuses the episode.")
-    max_offset: int = Field(2, ge=0, description="Shifts searched in [-max_offset, max_offset].")
-    max_mean_abs_diff: float = Field(12.0, gt=0, description="Refuse an episode whose mean per-frame |render - frame| (0..255) is larger.")
+    max_offset: int = Field(2, ge=1, description="Shifts searched: offset - max_offset .. offset + max_offset.")
+    frames: int = Field(8, ge=3, description="Dataset frames sampled (spread over the episode, where the state moves most); each is rendered at every searched shift.")
+    shadows: bool = Field(False, description="Draw shadows in the compared renders (with a software renderer the shadow pass is most of the cost; structure barely depends on it).")
+    max_distance: float = Field(0.25, gt=0, le=2, description=(
+        "Refuse an episode whose median structure distance (1 - correlation of the image gradients) at the offset is larger: "
+        "wrong model, camera, orientation or episode. A renderer, lighting or codec change stays well below (docs/replay.md)."))
+    min_sharpness: float = Field(0.5, description=(
+        "Refuse an episode whose optimum over shifts is flatter: the stored frames must be clearly closer to the render of their own "
+        "state than to the neighbouring states' (about 1 when right, about 0 for a wrong episode)."))
+    max_mean_abs_diff: float | None = Field(None, gt=0, description=(
+        "Optional colour check: refuse a mean |render - frame| (0..255) above this. Off by default: a renderer version or lighting "
+        "change moves colours (LIBERO-Object: about 36 between MuJoCo 2.3.7 and 3.3.7) without moving any mask."))
     enabled: bool = True
 
 
 class ReplayMaskParams(MasksCommon):
     source: Literal["replay"] = "replay"
     format: Literal["robomimic-hdf5", "robocasa-extras"] = Field(description="Layout of the recorded states (docs/replay.md).")
-    path: Path = Field(description="The HDF5 file, or the folder holding extras/.")
+    path: Path = Field(description="robomimic-hdf5: an HDF5 file or a folder of them (LIBERO: one per task); robocasa-extras: the folder holding extras/.")
     cameras: dict[str, str] = Field(description="Dataset view -> MuJoCo camera name.")
     orientation: Literal["none", "flipud", "rot180"] = Field("flipud", description="How MuJoCo's bottom-up render relates to the dataset's images.")
-    entities: dict[str, list[str]] = Field(description="Entity -> body-name prefixes; each matched body counts with its whole subtree (deepest match wins).")
+    entities: dict[str, list[str]] = Field(default_factory=dict, description=(
+        "Overrides: entity -> body-name prefixes. An entity not listed is its instance name (body '<name>' or '<name>_*', "
+        "else the body holding site '<name>', e.g. a LIBERO drawer region). Each matched body counts with its subtree; "
+        "the most specific match wins."))
     asset_paths: list[str] = Field(default_factory=list, description="Folders searched for meshes/textures the XML names; 'package:NAME/sub' is inside an installed package.")
     geom_groups: list[int] = Field([1, 2], description="MuJoCo geom groups drawn (robosuite, LIBERO, RoboCasa: visual meshes, not group 0 collision geoms).")
-    kinematics: Literal["state", "previous-substep"] = Field("state", description=(
-        "'state': render the recorded state; 'previous-substep': the pose robosuite drew its observation with (it renders "
-        "after mj_step without mj_forward, so bodies lag one physics substep behind the recorded qpos)."))
-    episode_map: Literal["index", "actions"] = Field("index", description="'index': episode i replays the i-th raw episode; 'actions': matched by action hash.")
+    kinematics: Literal["state", "previous-substep", "auto"] = Field("state", description=(
+        "'state': render the recorded state (images regenerated from states: LIBERO's own datasets); 'previous-substep': the pose "
+        "robosuite drew a live observation with (it renders after mj_step without mj_forward, one physics substep behind the "
+        "recorded qpos: robosuite's data collection, OpenVLA's LIBERO regeneration and so openpi's LIBERO); 'auto': per episode "
+        "the one whose renders are closer to the sampled frames (both are measured and reported either way)."))
+    episode_map: Literal["index", "actions"] = Field("index", description=(
+        "'index': episode i replays the i-th raw episode (checked against the actions when both sides have them); "
+        "'actions': matched by action hash."))
     actions_key: str = Field("actions", description="The dataset's action column matched against the raw actions.")
     match_threshold: float = Field(1e-4, ge=0, description="Nearest-match limit on the mean |action difference|.")
     alignment: ReplayAlignmentParams = ReplayAlignmentParams()

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from focal_prep.config import load_run_config
-from focal_prep.errors import ConfigError, DataError
+from focal_prep.errors import DataError
 from focal_prep.masks import make_mask_source
 from focal_prep.masks.replay import ReplaySource
 from focal_prep.masks.replay_match import action_hash, frame_alignment, match_episodes
@@ -76,8 +76,12 @@ def test_replay_reproduces_the_shipped_sidecar(dataset):
             differ = (labels(m, v) != sidecar_labels(ep.episode_index, v, FRAMES)).reshape(FRAMES, -1).sum(axis=1)
             assert not differ.any(), f"episode {ep.episode_index} {v}: pixels differing per frame {differ.tolist()}"
         a = rs.reports[ep.episode_index]["alignment"]
-        assert a["best_offset"] == 0 and a["mean_abs_diff"] < 4 and a["psnr_min_db"] > 28, a
-        assert m.source_qa["image"]["red_cube"]["replay"]["raw"] == f"demo_{ep.episode_index}"
+        assert a["best_offset"] == 0 and a["distance"] < 0.02 and a["sharpness"] > 0.8, a
+        assert a["mean_abs_diff"] < 4 and a["psnr_min_db"] > 28, a
+        # the live-recorded demo: the substep-corrected pose is measurably closer than the recorded one
+        assert a["kinematics"]["previous-substep"] < 0.8 * a["kinematics"]["state"], a
+        qa = m.source_qa["image"]["red_cube"]["replay"]
+        assert qa["raw"] == f"demo_{ep.episode_index}" and qa["pairing"]["actions"] == "verified"
 
 
 def test_state_pose_without_the_substep_correction_differs_only_at_edges(dataset):
@@ -100,7 +104,7 @@ def test_states_shifted_by_one_frame_are_refused_unless_configured(dataset, tmp_
         rs.episode_masks(src, prefix(eps[0]), VIEWS, ENTITIES)
     assert e.value.episode == 0 and e.value.field == "alignment"
     a = rs.reports[0]["alignment"]
-    scores = {int(k): v for k, v in a["mean_abs_diff_by_offset"].items()}
+    scores = {int(k): v for k, v in a["distance_by_offset"].items()}
     assert scores[1] < 0.8 * scores[0]
     ok = source(path=path, alignment=PARAMS.alignment.model_copy(update={"offset": 1}))
     m = ok.episode_masks(src, prefix(eps[0]), ["image"], ENTITIES)
@@ -110,10 +114,12 @@ def test_states_shifted_by_one_frame_are_refused_unless_configured(dataset, tmp_
 
 def test_frame_alignment_finds_a_constant_offset():
     rng = np.random.default_rng(0)
-    frames = rng.integers(0, 255, (20, 8, 8, 3), dtype=np.uint8)
-    assert frame_alignment(frames, frames, 0, 2).offset == 0
-    assert frame_alignment(frames, frames[2:], 0, 3).offset == 2  # stored frame t is render t + 2
-    assert frame_alignment(frames[1:], frames, 0, 2, first_state=1).offset == 0
+    frames = rng.integers(0, 255, (20, 16, 16, 3), dtype=np.uint8)
+    renders = dict(enumerate(frames))
+    a = frame_alignment(renders, {t: frames[t] for t in range(2, 18)}, 0, 2)
+    assert a.offset == 0 and a.sharpness > 0.9 and max(a.distance) < 1e-6
+    assert frame_alignment(renders, {t: frames[t + 2] for t in range(2, 16)}, 0, 3).offset == 2  # stored frame t is render t + 2
+    assert frame_alignment({s: f for s, f in renders.items() if s >= 1}, {t: frames[t] for t in range(3, 15)}, 0, 2).offset == 0
 
 
 def test_shuffled_episodes_are_matched_back_by_actions(dataset, tmp_path):
@@ -128,7 +134,7 @@ def test_shuffled_episodes_are_matched_back_by_actions(dataset, tmp_path):
 
     rs = source(path=edited_copy(tmp_path, shuffle), episode_map="actions")
     for ep in eps:
-        m = rs.match(src, ep)
+        m = rs.pairing(ep.episode_index, src)
         assert (m.how, m.raw) == ("exact", f"demo_{order.index(ep.episode_index)}")
     # the pure matcher: nearest under the threshold, ambiguous, unmatched
     acts = {ep.episode_index: src.column(ep, "actions").astype(np.float32) for ep in eps}
@@ -224,10 +230,11 @@ def test_unknown_camera_and_unmatched_entity_prefix(dataset):
     assert e.value.field == "entities.red_cube"
 
 
-def test_entity_the_task_names_but_the_config_lacks(dataset):
+def test_entity_the_task_names_but_the_scene_lacks(dataset):
     src, eps = dataset
-    with pytest.raises(ConfigError, match="no body prefixes for entity 'yellow_cube'"):
+    with pytest.raises(DataError, match=r"entity 'yellow_cube': no body is named 'yellow_cube' or starts with 'yellow_cube_', and no site") as e:
         source().episode_masks(src, prefix(eps[0], 2), VIEWS, ["yellow_cube"])
+    assert e.value.field == "entities.yellow_cube" and "stages.masks.entities.yellow_cube" in str(e.value)
 
 
 def test_config_needs_replay_params():

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import hashlib
 import importlib.util
+import logging
 import os
 import xml.etree.ElementTree as ET
 from pathlib import Path, PurePosixPath
@@ -29,14 +30,17 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError, DataError
-from ..hashing import FileHashCache
 from ..sources import DatasetSource, EpisodeInfo
-from .replay_match import AlignmentReport, EpisodeMatch, frame_alignment, match_one
+from .replay_entities import EntityResolutionError, SceneNames, default_rule, resolve
+from .replay_match import AlignmentReport, frame_alignment, sample_frames, structure, structure_distance
+from .replay_pairing import dataset_pairings, pairing_of
 from .replay_readers import RawEpisode, RawEpisodeReader, open_reader
 from .sim import ORIENTATIONS
 from .storage import EpisodeMasks
 
 ASSET_TAGS = ("mesh", "texture", "hfield", "skin")
+KINEMATICS_GAIN = 0.8  # kinematics 'auto' switches when the other setting's distance is below this fraction
+log = logging.getLogger("focal_prep")
 
 
 def _mujoco():
@@ -135,38 +139,11 @@ def compile_model(xml: str, *, file: str, episode: int | None):
     return _COMPILED[key]
 
 
-def body_entity(model, entities: dict[str, list[str]]) -> tuple[np.ndarray, dict[str, int]]:
-    """Per body: entity index + 1 (0: none). A body belongs to the entity whose prefix matches
-    the body itself or its deepest matching ancestor. Also returns bodies matched per entity."""
-    mujoco = _mujoco()
-    names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b) or "" for b in range(model.nbody)]
-    own = np.zeros(model.nbody, np.int64)  # entity + 1 whose prefix matches this body's own name
-    counts = {e: 0 for e in entities}
-    for b, name in enumerate(names):
-        for i, (e, prefixes) in enumerate(entities.items()):
-            if any(name.startswith(p) for p in prefixes):
-                if own[b]:
-                    other = list(entities)[own[b] - 1]
-                    raise ConfigError(f"stages.masks.entities: body {name!r} matches both {other!r} and {e!r}")
-                own[b] = i + 1
-                counts[e] += 1
-    label = np.zeros(model.nbody, np.int64)
-    for b in range(model.nbody):  # parents come before children in MuJoCo's body order
-        parent = int(model.body_parentid[b])
-        label[b] = own[b] if own[b] else (label[parent] if b > 0 else 0)
-    return label, counts
-
-
-def entity_lut(model, entities: dict[str, list[str]], *, file: str, episode: int | None) -> np.ndarray:
-    """geom id + 1 -> entity index + 1 (uint8; index 0 is "no geom")."""
-    if len(entities) > 255:
-        raise ConfigError("stages.masks.entities: at most 255 entities")
-    label, counts = body_entity(model, entities)
-    empty = [e for e, n in counts.items() if n == 0]
-    if empty:
-        raise DataError(f"entity {empty[0]!r}: no body name starts with {entities[empty[0]]}", file=file, episode=episode, field=f"entities.{empty[0]}")
+def entity_lut(model, labels: np.ndarray) -> np.ndarray:
+    """geom id + 1 -> entity index + 1 (uint8; index 0 is "no geom"), from per-body labels
+    (``replay_entities.resolve``)."""
     lut = np.zeros(model.ngeom + 1, np.uint8)
-    lut[1:] = label[model.geom_bodyid]
+    lut[1:] = labels[model.geom_bodyid]
     return lut
 
 
@@ -208,15 +185,16 @@ class StateRenderer:
         for g in geom_groups:  # robosuite: collision geoms (group 0) hidden unless render_collision_mesh
             self.opt.geomgroup[g] = 1
         self.nq, self.nv = model.nq, model.nv
-        self.previous_substep = kinematics == "previous-substep"
+        self.kinematics = kinematics
         self.geom_type = int(mujoco.mjtObj.mjOBJ_GEOM)  # a plain int: numpy compares an enum object element by element
 
-    def set_state(self, state: np.ndarray) -> None:
+    def set_state(self, state: np.ndarray, kinematics: str | None = None) -> None:
+        """Pose the model as recorded (``kinematics``: this call's setting, default the renderer's)."""
         d = self.data
         d.time = state[0]
         d.qpos[:] = state[1 : 1 + self.nq]
         d.qvel[:] = state[1 + self.nq : 1 + self.nq + self.nv]
-        if self.previous_substep:  # undo the last position integration: qpos_prev = qpos - dt * qvel (on the manifold)
+        if (kinematics or self.kinematics) == "previous-substep":  # undo the last position integration: qpos_prev = qpos - dt * qvel (on the manifold)
             self.mujoco.mj_integratePos(self.model, d.qpos, d.qvel, -self.model.opt.timestep)
         self.mujoco.mj_forward(self.model, d)
 
@@ -233,10 +211,18 @@ class StateRenderer:
         ids = np.where(seg[..., 1] == self.geom_type, seg[..., 0], -1)
         return self.lut[ids[::-1] + 1]  # mujoco.Renderer returns top-down; back to GL order
 
-    def rgb(self, camera: str, hw: tuple[int, int]) -> np.ndarray:
+    def rgb(self, camera: str, hw: tuple[int, int], shadows: bool = True) -> np.ndarray:
+        """The colour image (``shadows=False``: without the shadow pass, most of a software
+        renderer's cost; edges of objects and the robot stay where they are)."""
         r = self.renderers[hw]
         r.update_scene(self.data, camera=camera, scene_option=self.opt)
-        return r.render()[::-1].copy()
+        flag = self.mujoco.mjtRndFlag.mjRND_SHADOW
+        was = r.scene.flags[flag]
+        if not shadows:
+            r.scene.flags[flag] = 0
+        img = r.render()[::-1].copy()
+        r.scene.flags[flag] = was
+        return img
 
     def close(self) -> None:
         for r in self.renderers.values():
@@ -249,14 +235,19 @@ class StateRenderer:
 class ReplaySource:
     def __init__(self, params, config: Any) -> None:
         self.params = params
+        self.config = config
         self.path = config.path(params.path)
         base = config.source_path.parent if getattr(config, "source_path", None) is not None else None
         self.folders = [resolve_search_folder(e, base) for e in params.asset_paths]
         self._reader: RawEpisodeReader | None = None
-        self._models: dict[str, Any] = {}
-        self._raw_actions: dict[str, np.ndarray] | None = None
-        self._hash = FileHashCache()
-        self.reports: dict[int, dict[str, Any]] = {}  # episode -> {"raw", "match", "alignment"}
+        self._models: dict[str, Any] = {}  # model XML sha256 -> MjModel
+        self._scenes: dict[str, SceneNames] = {}  # model XML sha256 -> names (plan time: from the XML)
+        self._xml_sha: dict[str, str] = {}  # raw key -> model XML sha256
+        self._resolved: dict[tuple, tuple[np.ndarray, dict]] = {}  # (scene, entities, overrides) -> labels, how
+        self._dataset = None
+        self._pairings: Any = False  # not read yet (None: the dataset has no action column)
+        self._tasks = None
+        self.reports: dict[int, dict[str, Any]] = {}  # episode -> {"raw", "pairing", "alignment", "entities"}
 
     @classmethod
     def from_params(cls, params: Any, config: Any) -> "ReplaySource":
@@ -264,17 +255,24 @@ class ReplaySource:
 
     # -- fingerprints
     def identity(self) -> dict[str, Any]:
+        """What every episode's masks depend on. Entity prefixes are per episode (the
+        episode's task decides which apply), so they are in ``episode_inputs``."""
         from importlib import metadata
 
         p = self.params.own_params()  # without `source` and the masks stage's shared fields
+        p.pop("entities", None)
         return {"kind": "replay", "params": p, "mujoco": metadata.version("mujoco") if importlib.util.find_spec("mujoco") else None}
 
     def episode_inputs(self, episode: EpisodeInfo, task: Any = None) -> dict[str, Any]:
-        if self.params.episode_map == "actions":  # any raw episode may be the match
-            return {"raw_file_sha256": self._hash(self.path) if self.path.is_file() else "missing"}
-        reader = self.reader()
-        key = self._index_key(episode)
-        return {"raw": key, "raw_sha256": hashlib.sha256(reader.content_digest(key)).hexdigest()}
+        """The raw episode this one replays (by index or by actions) and its content: an edit
+        of one raw episode invalidates the dataset episode that replays it, no other."""
+        pairing = self.pairing(episode.episode_index)
+        out: dict[str, Any] = {"pairing": pairing.as_dict()}
+        if pairing.raw is not None:
+            out["raw_sha256"] = hashlib.sha256(self.reader().content_digest(pairing.raw)).hexdigest()
+        entities = list(task.entities) if task is not None else self._task_entities(episode) or []
+        out["entity_prefixes"] = {e: self.params.entities.get(e, "default") for e in sorted(entities)}
+        return out
 
     # -- plan time
     def reader(self) -> RawEpisodeReader:
@@ -282,91 +280,142 @@ class ReplaySource:
             self._reader = open_reader(self.params.format, self.path)
         return self._reader
 
+    def dataset(self):
+        if self._dataset is None:
+            from ..sources import source_for
+
+            self._dataset = source_for(self.config)
+        return self._dataset
+
+    def pairing(self, episode: int, source: DatasetSource | None = None) -> Pairing:
+        """The raw episode a dataset episode replays (``replay_pairing``; decided once per
+        process for the whole dataset)."""
+        src = source if source is not None else self.dataset()
+        if self._pairings is False:
+            self._pairings = dataset_pairings(self.params, self.reader(), src)
+        return pairing_of(self.params, self.reader(), src, episode, self._pairings)
+
+    def _task_entities(self, episode: EpisodeInfo) -> list[str] | None:
+        if self.config.tasks is None:
+            return []
+        if self._tasks is None:
+            from ..stages.common import TaskLookup
+
+            self._tasks = TaskLookup(self.config)
+        try:
+            return self._tasks.entities(episode)
+        except DataError:
+            return None  # the unit fails with the named error
+
     def check(self, episodes: list[EpisodeInfo]) -> None:
-        """The raw file opens; with ``episode_map: index`` there is a raw episode per dataset
-        episode, long enough for the offset; the first raw episode's model compiles, has the
-        cameras, the entities and the state width."""
+        """Before any unit: the raw data opens; every episode has a raw episode long enough for
+        the offset (index mode); the action column exists (actions mode); and per distinct
+        scene, from its model XML (nothing compiled): the cameras exist, the assets are found,
+        and every entity of every task replayed in it resolves to bodies. The first scene is
+        compiled too (MuJoCo accepts it, the state width)."""
+        p = self.params
+        if p.format == "robocasa-extras" and p.episode_map == "actions":
+            raise ConfigError("stages.masks.episode_map: 'actions' needs raw actions, and robocasa-extras keeps none (its episodes are "
+                              "named by the dataset's episode index): use episode_map: index")
         reader = self.reader()
-        keys = reader.keys()
-        off = self.params.alignment.offset
-        if self.params.episode_map == "index":
-            for ep in episodes:
-                n = reader.length(self._index_key(ep))
+        if p.episode_map == "actions" and p.actions_key not in self.dataset().features:
+            raise ConfigError(f"stages.masks.actions_key: the dataset has no column {p.actions_key!r} to match episodes by "
+                              f"(its features: {sorted(self.dataset().features)})")
+        pairing = {e.episode_index: self.pairing(e.episode_index) for e in episodes}
+        missing = [pr for pr in pairing.values() if pr.actions == "no raw episode"]
+        if missing:  # too few raw episodes for the dataset: nothing to exclude one by one
+            raise DataError(missing[0].error or "no raw episode", file=str(self.path), episode=missing[0].episode)
+        refused = [pr for pr in pairing.values() if pr.error]
+        if refused:
+            log.warning("replay: %d of %d episodes will be refused; first: episode %d: %s", len(refused), len(pairing), refused[0].episode, refused[0].error)
+        off = p.alignment.offset
+        first = True
+        for ep in episodes:
+            pr = pairing[ep.episode_index]
+            if pr.raw is None:
+                continue
+            if p.episode_map == "index":
+                n = reader.length(pr.raw)
                 if off < 0 or ep.length + off > n:
                     raise DataError(f"{n} recorded states for {ep.length} frames with offset {off}: frames without a state",
-                                    file=str(self.path), episode=ep.episode_index, field="states")
-        if not keys:
-            return
-        raw = reader.read(keys[0])
-        ep0 = episodes[0].episode_index if episodes else None
-        model, lut = self.model_for(raw, ep0)
-        check_state_width(model, raw.states, file=raw.file, episode=ep0)
-        for cam in self.params.cameras.values():
-            camera_id(model, cam, file=raw.file, episode=ep0)
+                                    file=reader.file_of(pr.raw), episode=ep.episode_index, field="states")
+            if first:  # one scene compiled (the XML checks below do not see what only MuJoCo checks)
+                raw = reader.read(pr.raw)
+                check_state_width(self.model_for(raw, ep.episode_index), raw.states, file=raw.file, episode=ep.episode_index)
+                first = False
+            sha = self._scene_sha(pr.raw)
+            scene = self._scene_from_xml(pr.raw, sha, ep.episode_index)
+            for cam in p.cameras.values():
+                if cam not in scene.cameras:
+                    raise DataError(f"the model has no camera {cam!r} (cameras: {list(scene.cameras)})", file=reader.file_of(pr.raw),
+                                    episode=ep.episode_index, field=f"cameras.{cam}")
+            entities = self._task_entities(ep)
+            if entities:
+                self.resolve(scene, sha, entities, pr.raw, ep)
 
-    def _index_key(self, episode: EpisodeInfo) -> str:
-        keys = self.reader().keys()
-        i = episode.episode_index
-        if self.params.format == "robocasa-extras":  # named by the dataset's episode index
-            if f"episode_{i:06d}" not in keys:
-                raise DataError(f"no raw episode for dataset episode {i}", file=str(self.path / "extras" / f"episode_{i:06d}"), episode=i)
-            return f"episode_{i:06d}"
-        if i >= len(keys):
-            raise DataError(f"no raw episode for dataset episode {i}: the file has {len(keys)} ({keys[0]}..{keys[-1]})", file=str(self.path), episode=i)
-        return keys[i]
+    def _scene_sha(self, key: str) -> str:
+        if key not in self._xml_sha:
+            self._xml_sha[key] = hashlib.sha256(self.reader().model_xml(key).encode()).hexdigest()
+        return self._xml_sha[key]
+
+    def _scene_from_xml(self, key: str, sha: str, episode: int) -> SceneNames:
+        if sha not in self._scenes:
+            xml = self.reader().model_xml(key)
+            remap_assets(xml, self.folders, file=self.reader().file_of(key), episode=episode)  # every asset is found
+            try:
+                self._scenes[sha] = SceneNames.from_xml(xml)
+            except ET.ParseError as e:
+                raise DataError(f"model XML is not well-formed: {e}", file=self.reader().file_of(key), episode=episode, field="model_file") from None
+        return self._scenes[sha]
+
+    def resolve(self, scene: SceneNames, sha: str, entities: list[str], key: str, ep: EpisodeInfo) -> tuple[np.ndarray, dict]:
+        """Per-body entity labels of one scene for one task's entities (cached per scene and
+        entity set: one resolution per distinct scene, however many episodes)."""
+        overrides = {e: self.params.entities[e] for e in entities if e in self.params.entities}
+        ck = (sha, tuple(entities), tuple(sorted((e, tuple(v)) for e, v in overrides.items())))
+        if ck not in self._resolved:
+            if len(entities) > 255:
+                raise ConfigError("stages.masks: at most 255 entities per task")
+            try:
+                self._resolved[ck] = resolve(scene, entities, overrides)
+            except EntityResolutionError as e:
+                hint = "" if e.entity in self.params.entities else f" (rule: {default_rule(e.entity)}); map it with stages.masks.entities.{e.entity}: [<body-name prefix>]"
+                raise DataError(f"task {ep.task!r}: {e} in the scene of raw episode {key}{hint}", file=self.reader().file_of(key),
+                                episode=ep.episode_index, field=f"entities.{e.entity}") from None
+        return self._resolved[ck]
 
     def model_for(self, raw: RawEpisode, episode: int | None):
-        """(MjModel, entity LUT), compiled once per distinct XML."""
+        """The compiled MjModel, once per distinct XML."""
         h = hashlib.sha256(raw.model_xml.encode()).hexdigest()
         if h not in self._models:
             xml = remap_assets(raw.model_xml, self.folders, file=raw.file, episode=episode)
-            model = compile_model(xml, file=raw.file, episode=episode)
-            self._models[h] = (model, entity_lut(model, self.params.entities, file=raw.file, episode=episode))
+            self._models[h] = compile_model(xml, file=raw.file, episode=episode)
         return self._models[h]
-
-    # -- matching
-    def raw_actions(self) -> dict[str, np.ndarray]:
-        if self._raw_actions is None:
-            reader = self.reader()
-            acts = {k: reader.actions(k) for k in reader.keys()}
-            missing = [k for k, a in acts.items() if a is None]
-            if missing:
-                raise DataError(f"episode_map 'actions' needs actions in the raw file; {missing[0]} has none", file=str(self.path), field="actions")
-            self._raw_actions = acts  # type: ignore[assignment]
-        return self._raw_actions  # type: ignore[return-value]
-
-    def match(self, source: DatasetSource, episode: EpisodeInfo) -> EpisodeMatch:
-        actions_key = self.params.actions_key
-        try:
-            acts = source.column(episode, actions_key)
-        except (KeyError, DataError) as e:
-            raise DataError(f"episode matching needs the dataset's {actions_key!r} column: {e}", episode=episode.episode_index, field=actions_key) from None
-        return match_one(episode.episode_index, acts, self.raw_actions(), self.params.match_threshold)
 
     # -- masks
     def episode_masks(self, source: DatasetSource, episode: EpisodeInfo, views: list[str], entities: list[str], task: Any = None) -> EpisodeMasks:
         ep, p = episode.episode_index, self.params
-        report: dict[str, Any] = {}
-        if p.episode_map == "actions":
-            m = self.match(source, episode)
-            report["match"] = m.as_dict()
-            if m.raw is None:
-                raise DataError(f"no raw episode matches by actions ({m.how}, distance {m.distance:.3g}, candidates {m.candidates})", file=str(self.path), episode=ep, field="actions")
-            key = m.raw
-        else:
-            key = self._index_key(episode)
+        pairing = self.pairing(ep, source)
+        report: dict[str, Any] = {"pairing": pairing.as_dict()}
+        self.reports[ep] = report
+        if pairing.raw is None:
+            raise DataError(pairing.error or "no raw episode", file=str(self.path), episode=ep, field="stages.masks.episode_map")
+        key = pairing.raw
         report["raw"] = key
         raw = self.reader().read(key)
-        model, lut = self.model_for(raw, ep)
+        model = self.model_for(raw, ep)
         check_state_width(model, raw.states, file=raw.file, episode=ep)
         unknown_views = [v for v in views if v not in p.cameras]
         if unknown_views:
             raise ConfigError(f"stages.masks.cameras names no MuJoCo camera for view {unknown_views[0]!r}")
-        unknown = [e for e in entities if e not in p.entities]
-        if unknown:
-            raise ConfigError(f"stages.masks.entities has no body prefixes for entity {unknown[0]!r} (the task manifest names it)")
         for v in views:
             camera_id(model, p.cameras[v], file=raw.file, episode=ep)
+        sha = hashlib.sha256(raw.model_xml.encode()).hexdigest()
+        if sha not in self._scenes:
+            self._scenes[sha] = SceneNames.from_model(model)
+        labels_by_body, how = self.resolve(self._scenes[sha], sha, list(entities), key, episode)
+        report["entities"] = how
+        lut = entity_lut(model, labels_by_body)
         T, S, off = episode.length, len(raw.states), p.alignment.offset
         lo, hi = off, T + off  # states used for frames 0..T-1
         if lo < 0 or hi > S:
@@ -381,55 +430,96 @@ class ReplaySource:
             sizes[align_view] = (episode.cameras[align_view].height, episode.cameras[align_view].width)
             if align_view not in p.cameras:
                 raise ConfigError(f"stages.masks.cameras names no MuJoCo camera for the alignment view {align_view!r}")
-        r_lo, r_hi = (max(0, lo - p.alignment.max_offset), min(S, hi + p.alignment.max_offset)) if do_align else (lo, hi)
-        labels = {v: np.zeros((T, *sizes[v]), np.uint8) for v in views}
         orient = ORIENTATIONS[p.orientation]
-        renderer = StateRenderer(model, lut, sizes, p.geom_groups, p.kinematics)
-
-        def set_state(s: int) -> None:
-            try:
-                renderer.set_state(raw.states[s])
-            except ValueError as e:
-                raise DataError(f"cannot set state: {e}", file=raw.file, episode=ep, frame=s - off, field="states") from None
-
+        kinematics = p.kinematics if p.kinematics != "auto" else "state"
+        renderer = StateRenderer(model, lut, sizes, p.geom_groups, kinematics)
+        labels = {v: np.zeros((T, *sizes[v]), np.uint8) for v in views}
         try:
             if do_align:  # first, so that a misaligned episode is refused before its masks are rendered
-                rgb = []
-                for s in range(r_lo, r_hi):
-                    set_state(s)
-                    rgb.append(renderer.rgb(p.cameras[align_view], sizes[align_view]))
-                a = frame_alignment(orient(np.stack(rgb)), source.frames(episode, align_view), off, p.alignment.max_offset, first_state=r_lo)
-                report["alignment"] = {"view": align_view, **a.as_dict()}
-                self.reports[ep] = report
+                a, kinematics = self._align(source, episode, raw, renderer, align_view, sizes[align_view], orient)
+                report["alignment"] = {"view": align_view, "kinematics_used": kinematics, **a.as_dict()}
                 self._refuse_misaligned(a, raw, ep)
             for s in range(lo, hi):
-                set_state(s)
+                self._set_state(renderer, raw, s, ep, off, kinematics)
                 for v in views:
                     labels[v][s - off] = renderer.labels(p.cameras[v], sizes[v])
         finally:
             renderer.close()
-        self.reports[ep] = report
+        report["kinematics"] = kinematics
         out = EpisodeMasks(T, {v: sizes[v] for v in views})
         for v in views:
             seg = orient(labels[v])
             for e in entities:
-                out.masks[(v, e)] = np.ascontiguousarray(seg == list(p.entities).index(e) + 1)
+                out.masks[(v, e)] = np.ascontiguousarray(seg == list(entities).index(e) + 1)
             out.source_qa[v] = {e: {"replay": report} for e in entities}
         return out
+
+    @staticmethod
+    def _set_state(renderer: "StateRenderer", raw: RawEpisode, s: int, ep: int, off: int, kinematics: str | None = None) -> None:
+        try:
+            renderer.set_state(raw.states[s], kinematics)
+        except ValueError as e:
+            raise DataError(f"cannot set state: {e}", file=raw.file, episode=ep, frame=s - off, field="states") from None
+
+    def _align(self, source: DatasetSource, episode: EpisodeInfo, raw: RawEpisode, renderer: "StateRenderer", view: str, hw: tuple[int, int], orient):
+        """Render the sampled frames' states at every searched shift (and, at the offset, with
+        the other kinematics setting) and compare them with the stored frames."""
+        p = self.params.alignment
+        T, S, off = episode.length, len(raw.states), p.offset
+        q = raw.states[:, 1:]  # qpos and qvel: the state moves where these change
+        motion = np.zeros(T)
+        for t in range(T):
+            s0, s1 = max(0, t + off - 1), min(S - 1, t + off + 1)
+            motion[t] = float(np.abs(q[s1] - q[s0]).sum())
+        frames = sample_frames(T, motion, p.frames)
+        cam = self.params.cameras[view]
+        stored_all = source.frames(episode, view)
+        stored = {t: stored_all[t] for t in frames}
+        configured = self.params.kinematics if self.params.kinematics != "auto" else "state"
+        other = "previous-substep" if configured == "state" else "state"
+        rendered: dict[int, np.ndarray] = {}
+        for t in frames:
+            for k in range(off - p.max_offset, off + p.max_offset + 1):
+                s = t + k
+                if 0 <= s < S and s not in rendered:
+                    self._set_state(renderer, raw, s, episode.episode_index, off, configured)
+                    rendered[s] = orient(renderer.rgb(cam, hw, p.shadows)[None])[0]
+        a = frame_alignment(rendered, stored, off, p.max_offset)
+        alt: dict[int, np.ndarray] = {}
+        for t in a.frames:
+            self._set_state(renderer, raw, t + off, episode.episode_index, off, other)
+            alt[t + off] = orient(renderer.rgb(cam, hw, p.shadows)[None])[0]
+        d_alt = structure_distance(structure(np.stack([stored[t] for t in a.frames])), structure(np.stack([alt[t + off] for t in a.frames])))
+        a.kinematics = {configured: float(np.median(a.distance)), other: float(np.median(d_alt))}
+        used = configured
+        if self.params.kinematics == "auto" and a.kinematics[other] < KINEMATICS_GAIN * a.kinematics[configured]:
+            used = other
+        return a, used
 
     def _refuse_misaligned(self, a: AlignmentReport, raw: RawEpisode, ep: int) -> None:
         p = self.params.alignment
         d = a.as_dict()
         if a.offset != p.offset:
             raise DataError(
-                f"states and images are shifted: frame t matches the render of state t{a.offset:+d} (mean |diff| by shift "
-                f"{d['mean_abs_diff_by_offset']}); set replay.alignment.offset: {a.offset} if this is known",
+                f"states and images are shifted: frame t matches the render of state t{a.offset:+d} (structure distance by shift "
+                f"{d['distance_by_offset']}); set stages.masks.alignment.offset: {a.offset} if this is known",
                 file=raw.file, episode=ep, field="alignment",
             )
-        if d["mean_abs_diff"] is not None and d["mean_abs_diff"] > p.max_mean_abs_diff:
-            worst = int(np.argmax(a.per_frame_mad))
+        if d["distance"] is not None and d["distance"] > p.max_distance:
+            worst = a.frames[int(np.argmax(a.distance))]
             raise DataError(
-                f"re-rendered frames differ from the dataset's: mean |diff| {d['mean_abs_diff']} > {p.max_mean_abs_diff} "
-                f"(worst frame {worst}: {a.per_frame_mad[worst]:.2f}, PSNR {a.per_frame_psnr[worst]:.1f} dB)",
+                f"re-rendered frames do not look like the dataset's: structure distance {d['distance']} > max_distance {p.max_distance} "
+                f"(worst sampled frame {worst}: {max(a.distance):.3f}; mean |diff| {d['mean_abs_diff']}): wrong model, camera, "
+                f"orientation or episode (raw {raw.key})",
                 file=raw.file, episode=ep, frame=worst, field="alignment",
             )
+        if a.sharpness is not None and a.moving_frames >= 3 and a.sharpness < p.min_sharpness:
+            raise DataError(
+                f"the images do not follow the states of raw {raw.key}: sharpness {a.sharpness:.2f} < min_sharpness {p.min_sharpness} "
+                f"(structure distance by shift {d['distance_by_offset']}, flat where the right pairing has a sharp optimum): "
+                "probably the wrong raw episode (check stages.masks.episode_map)",
+                file=raw.file, episode=ep, field="alignment",
+            )
+        if p.max_mean_abs_diff is not None and d["mean_abs_diff"] is not None and d["mean_abs_diff"] > p.max_mean_abs_diff:
+            raise DataError(f"re-rendered colours differ: mean |diff| {d['mean_abs_diff']} > max_mean_abs_diff {p.max_mean_abs_diff}",
+                            file=raw.file, episode=ep, field="alignment")

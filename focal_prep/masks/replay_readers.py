@@ -6,7 +6,8 @@ frame), the model XML and the episode metadata, plus the actions when the file h
 
 - ``robomimic-hdf5``: robomimic/LIBERO ``demo.hdf5``: ``data/demo_<i>/states``, ``actions``,
   attributes ``model_file`` (XML text; gzip-compressed bytes are read too) and ``ep_meta``
-  (JSON). Needs h5py (the ``replay`` extra).
+  (JSON); one file, or a folder of them (LIBERO: one per task; keys ``<file>/demo_<i>``).
+  Needs h5py (the ``replay`` extra).
 - ``robocasa-extras``: RoboCasa's LeRobot release: ``extras/episode_<index:06d>/`` with
   ``states.npz`` (key ``states``), ``model.xml.gz`` and ``ep_meta.json``; actions come from the
   LeRobot dataset itself, so this layout has none.
@@ -44,6 +45,14 @@ class RawEpisodeReader(Protocol):
 
     def read(self, key: str) -> RawEpisode: ...
 
+    def model_xml(self, key: str) -> str:
+        """The episode's model XML alone (plan-time checks read no states)."""
+        ...
+
+    def file_of(self, key: str) -> str:
+        """Where the raw episode lives, for error messages."""
+        ...
+
     def actions(self, key: str) -> np.ndarray | None:
         """float32 [T, A], or None where the layout keeps no actions."""
         ...
@@ -79,57 +88,100 @@ def decode_model_xml(value: Any, *, file: str, key: str) -> str:
 
 
 class RobomimicHDF5Reader:
+    """One robomimic-style HDF5 file (keys ``demo_<i>``), or a folder of them searched
+    recursively (LIBERO ships one file per task; keys ``<file path below the folder, without
+    .hdf5>/demo_<i>``). Files are opened when first read."""
+
     def __init__(self, path: Path) -> None:
         try:
             import h5py
         except ImportError:
             raise ConfigError("the replay mask source needs h5py: pip install 'focal-prep[replay]'") from None
+        self._h5py = h5py
         self.path = Path(path)
-        if not self.path.is_file():
+        if self.path.is_dir():
+            files = sorted((p for p in self.path.rglob("*") if p.suffix in (".hdf5", ".h5") and p.is_file()),
+                           key=lambda p: _natural(p.relative_to(self.path).as_posix()))
+            if not files:
+                raise DataError("the replay folder holds no .hdf5 files", file=str(self.path))
+            self._prefix = {f: f.relative_to(self.path).with_suffix("").as_posix() + "/" for f in files}
+        elif self.path.is_file():
+            files = [self.path]
+            self._prefix = {self.path: ""}
+        else:
             raise DataError("replay HDF5 file not found", file=str(self.path))
-        try:
-            self._f = h5py.File(self.path, "r")
-        except OSError as e:
-            raise DataError(f"cannot read the HDF5 file: {e}", file=str(self.path)) from None
-        if "data" not in self._f or not isinstance(self._f["data"], h5py.Group):
-            raise DataError("no 'data' group (not a robomimic-style file)", file=str(self.path), field="data")
-        self._keys = sorted((k for k in self._f["data"].keys() if k.startswith("demo")), key=_natural)
-        if not self._keys:
-            raise DataError("the 'data' group holds no demo_<i> episodes", file=str(self.path), field="data")
+        self._files: dict[Path, Any] = {}
+        self._where: dict[str, tuple[Path, str]] = {}  # key -> (file, demo group name)
+        self._keys: list[str] = []
+        for f in files:
+            demos = sorted((k for k in self._data(f).keys() if k.startswith("demo")), key=_natural)
+            if not demos and len(files) == 1:
+                raise DataError("the 'data' group holds no demo_<i> episodes", file=str(f), field="data")
+            for d in demos:
+                key = self._prefix[f] + d
+                self._where[key] = (f, d)
+                self._keys.append(key)
+
+    def _data(self, f: Path):
+        if f not in self._files:
+            try:
+                self._files[f] = self._h5py.File(f, "r")
+            except OSError as e:
+                raise DataError(f"cannot read the HDF5 file: {e}", file=str(f)) from None
+            data = self._files[f].get("data")
+            if data is None or not isinstance(data, self._h5py.Group):
+                raise DataError("no 'data' group (not a robomimic-style file)", file=str(f), field="data")
+        return self._files[f]["data"]
 
     def keys(self) -> list[str]:
         return list(self._keys)
 
+    def file_of(self, key: str) -> str:
+        """The file that holds a raw episode (for error messages)."""
+        return str(self._where[key][0]) if key in self._where else str(self.path)
+
+    def files(self) -> list[Path]:
+        return list(self._prefix)
+
     def _group(self, key: str):
-        if key not in self._keys:
+        if key not in self._where:
             raise DataError(f"no raw episode {key!r}", file=str(self.path), field=f"data/{key}")
-        return self._f["data"][key]
+        f, demo = self._where[key]
+        return self._data(f)[demo]
+
+    def _field(self, key: str, name: str) -> str:
+        return f"data/{self._where[key][1]}/{name}" if key in self._where else name
 
     def _states(self, key: str) -> np.ndarray:
         g = self._group(key)
         if "states" not in g:
-            raise DataError("episode has no states", file=str(self.path), field=f"data/{key}/states")
+            raise DataError("episode has no states", file=self.file_of(key), field=self._field(key, "states"))
         s = np.asarray(g["states"][()], np.float64)
         if s.ndim != 2 or len(s) == 0:
-            raise DataError(f"states have shape {s.shape}, expected [T, 1 + nq + nv]", file=str(self.path), field=f"data/{key}/states")
+            raise DataError(f"states have shape {s.shape}, expected [T, 1 + nq + nv]", file=self.file_of(key), field=self._field(key, "states"))
         return s
+
+    def model_xml(self, key: str) -> str:
+        """The episode's model XML only (no states read)."""
+        g = self._group(key)
+        if "model_file" not in g.attrs:
+            raise DataError("episode has no model_file attribute", file=self.file_of(key), field=f"data/{self._where[key][1]}.model_file")
+        return decode_model_xml(g.attrs["model_file"], file=self.file_of(key), key=f"data/{self._where[key][1]}")
 
     def read(self, key: str) -> RawEpisode:
         g = self._group(key)
-        if "model_file" not in g.attrs:
-            raise DataError("episode has no model_file attribute", file=str(self.path), field=f"data/{key}.model_file")
-        xml = decode_model_xml(g.attrs["model_file"], file=str(self.path), key=f"data/{key}")
+        xml = self.model_xml(key)
         meta_raw = g.attrs.get("ep_meta", "{}")
         try:
             ep_meta = json.loads(meta_raw if isinstance(meta_raw, str) else bytes(meta_raw).decode())
         except (ValueError, TypeError) as e:
-            raise DataError(f"ep_meta is not JSON: {e}", file=str(self.path), field=f"data/{key}.ep_meta") from None
-        return RawEpisode(key, str(self.path), self._states(key), xml, ep_meta)
+            raise DataError(f"ep_meta is not JSON: {e}", file=self.file_of(key), field=f"data/{self._where[key][1]}.ep_meta") from None
+        return RawEpisode(key, self.file_of(key), self._states(key), xml, ep_meta)
 
     def length(self, key: str) -> int:
         g = self._group(key)
         if "states" not in g:
-            raise DataError("episode has no states", file=str(self.path), field=f"data/{key}/states")
+            raise DataError("episode has no states", file=self.file_of(key), field=self._field(key, "states"))
         return int(g["states"].shape[0])
 
     def actions(self, key: str) -> np.ndarray | None:
@@ -141,6 +193,10 @@ class RobomimicHDF5Reader:
         xml = g.attrs.get("model_file", "")
         xml_b = xml.encode() if isinstance(xml, str) else np.asarray(xml).tobytes()
         return self._states(key).tobytes() + b"\0" + xml_b
+
+    def stats(self) -> tuple:
+        """(path, size, mtime) of every file: what a per-process cache of derived data keys on."""
+        return tuple((str(f), f.stat().st_size, f.stat().st_mtime_ns) for f in self._prefix)
 
 
 class RoboCasaExtrasReader:
@@ -175,13 +231,20 @@ class RoboCasaExtrasReader:
             raise DataError(f"states have shape {s.shape}, expected [T, 1 + nq + nv]", file=str(p), field="states")
         return s
 
-    def read(self, key: str) -> RawEpisode:
-        d = self._dir(key)
-        xml_path, meta_path = d / "model.xml.gz", d / "ep_meta.json"
+    def file_of(self, key: str) -> str:
+        return str(self.extras / key)
+
+    def model_xml(self, key: str) -> str:
+        xml_path = self._dir(key) / "model.xml.gz"
         try:
-            xml = decode_model_xml(xml_path.read_bytes(), file=str(xml_path), key=key)
+            return decode_model_xml(xml_path.read_bytes(), file=str(xml_path), key=key)
         except FileNotFoundError:
             raise DataError("episode has no model.xml.gz", file=str(xml_path)) from None
+
+    def read(self, key: str) -> RawEpisode:
+        d = self._dir(key)
+        meta_path = d / "ep_meta.json"
+        xml = self.model_xml(key)
         try:
             ep_meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
         except ValueError as e:

@@ -370,6 +370,31 @@ class DatasetSource:
         except Exception as e:
             raise DataError(f"cannot read column as numbers: {e}", file=ep.data_file, episode=ep.episode_index, field=key) from None
 
+    def data_files(self) -> list[Path]:
+        """Every parquet file of frame rows (v2.x: one per episode, v3.0: many episodes each)."""
+        return sorted(p for p in (self.root / "data").rglob("*.parquet") if p.is_file())
+
+    def column_by_episode(self, key: str) -> dict[int, np.ndarray]:
+        """One numeric column of every episode (float64 [T, ...] in frame order), each data file
+        read once: what a whole-dataset pass (e.g. matching episodes by actions) needs, in time
+        linear in the dataset, where ``column`` per episode would re-read shared files."""
+        out: dict[int, np.ndarray] = {}
+        for path in self.data_files():
+            try:
+                if key not in pq.read_schema(path).names:
+                    raise DataError(f"column {key!r} is missing", file=str(path), field=key)
+                tbl = pq.read_table(path, columns=["episode_index", "frame_index", key])
+            except (pa.ArrowException, OSError) as e:
+                raise DataError(f"unreadable parquet: {e}", file=str(path)) from None
+            eps = tbl["episode_index"].to_numpy()
+            order = np.lexsort((tbl["frame_index"].to_numpy(), eps))
+            values = self.column_values(tbl.take(pa.array(order)), key, None)  # type: ignore[arg-type]
+            eps = eps[order]
+            for ep in np.unique(eps):
+                lo, hi = np.searchsorted(eps, ep, "left"), np.searchsorted(eps, ep, "right")
+                out[int(ep)] = values[lo:hi]
+        return out
+
     def frames(self, ep: EpisodeInfo, key: str) -> np.ndarray:
         """All frames of one camera of one episode, uint8 [T, H, W, 3], in one batched decode."""
         cam = ep.cameras.get(key) or self.camera(key)

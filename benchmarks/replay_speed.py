@@ -119,7 +119,9 @@ def agreement() -> None:
             agree[v][0] += int((lab == ref).sum())
             agree[v][1] += lab.size
         a = src.reports[ep.episode_index]["alignment"]
-        print(f"episode {ep.episode_index} ({ep.length} frames) aligned: best offset {a['best_offset']}, mean |diff| by offset {a['mean_abs_diff_by_offset']}, PSNR mean {a['psnr_mean_db']} dB min {a['psnr_min_db']} dB")
+        print(f"episode {ep.episode_index} ({ep.length} frames) aligned: best offset {a['best_offset']}, structure distance by offset "
+              f"{a['distance_by_offset']}, sharpness {a['sharpness']}, mean |diff| {a['mean_abs_diff']}, PSNR mean {a['psnr_mean_db']} dB, "
+              f"kinematics {a['kinematics']}")
     dt = time.perf_counter() - t0
     n = sum(e.length for e in eps)
     for v, (ok, tot) in agree.items():

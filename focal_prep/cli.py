@@ -213,6 +213,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
         secs = res["seconds_per_episode"]
         print(f"wrote {args.out}: {len(secs)} episodes, frames {res['frames']}, {sum(secs) / len(secs):.1f} s per episode")
         return 0
+    if args.kind == "scenes":
+        from .demo.replay_scenes import make_scenes_demo
+
+        cfg = make_scenes_demo(Path(args.out), episodes_per_task=args.episodes_per_task, size=args.size, seed=args.seed,
+                               frames=args.max_frames or 20, write_config=not args.data_only)
+        print(f"wrote {args.out} (run config {cfg})")
+        return 0
     from .demo.synthetic import make_synthetic_demo
 
     out = make_synthetic_demo(Path(args.out), episodes_per_task=args.episodes_per_task, size=args.size, seed=args.seed, write_config=not args.data_only)
@@ -322,9 +329,10 @@ def build_parser() -> argparse.ArgumentParser:
     rv.add_argument("--json", action="store_true")
     rv.set_defaults(func=cmd_review)
 
-    d = sub.add_parser("demo", help="generate a demo dataset: robosuite (simulator, needs the sim extra) or synthetic (drawn, for tests)")
+    d = sub.add_parser("demo", help="generate a demo dataset: robosuite (simulator, needs the sim extra), scenes (plain MuJoCo, two scenes "
+                       "with raw states for the replay source, needs the replay extra) or synthetic (drawn, for tests)")
     d.add_argument("out")
-    d.add_argument("--kind", choices=["robosuite", "synthetic"], default="robosuite")
+    d.add_argument("--kind", choices=["robosuite", "scenes", "synthetic"], default="robosuite")
     d.add_argument("--max-frames", type=int, default=None, help="robosuite: stop recording an episode after this many frames")
     d.add_argument("--episodes-per-task", type=int, default=2)
     d.add_argument("--size", type=int, default=128)

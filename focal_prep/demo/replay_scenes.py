@@ -194,9 +194,11 @@ def states_of(model, qpos: np.ndarray) -> np.ndarray:
     return np.concatenate([np.arange(T)[:, None] * dt, qpos, qvel], axis=1)
 
 
-def make_scenes_demo(out: Path, episodes_per_task: int = 2, size: int = 64, frames: int = 20, seed: int = 0, write_config: bool = True) -> Path:
-    """Write dataset/ (LeRobot v3.0), raw/demo.hdf5, raw/demo_listdir.hdf5, truth/, tasks.yaml
-    and run.yaml under ``out``; returns the run config's path."""
+def make_scenes_demo(out: Path, episodes_per_task: int = 2, size: int = 64, frames: int = 20, seed: int = 0, write_config: bool = True,
+                     video: bool = False) -> Path:
+    """Write dataset/ (LeRobot v3.0; images as PNG, or AV1 video with ``video``), raw/demo.hdf5,
+    raw/demo_listdir.hdf5, truth/, tasks.yaml and run.yaml under ``out``; returns the run
+    config's path."""
     os.environ.setdefault("MUJOCO_GL", "osmesa")
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -207,9 +209,10 @@ def make_scenes_demo(out: Path, episodes_per_task: int = 2, size: int = 64, fram
     if out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True)
-    features = {k: {"dtype": "video", "shape": (size, size, 3), "names": ["height", "width", "channel"]} for k in CAMERAS}
+    kind = "video" if video else "image"
+    features = {k: {"dtype": kind, "shape": (size, size, 3), "names": ["height", "width", "channel"]} for k in CAMERAS}
     features["actions"] = {"dtype": "float32", "shape": (7,), "names": None}
-    ds = LeRobotDataset.create("focal-prep/scenes-demo", fps=FPS, features=features, root=out / "dataset", use_videos=True)
+    ds = LeRobotDataset.create("focal-prep/scenes-demo", fps=FPS, features=features, root=out / "dataset", use_videos=video)
     raw: list[dict[str, Any]] = []
     plan = [(task, seed * 1000 + 10 * k + i) for k in range(episodes_per_task) for i, task in enumerate(TASKS)]
     for ep, (task, ep_seed) in enumerate(plan):

@@ -34,7 +34,7 @@ from ..sources import DatasetSource, EpisodeInfo
 from .replay_entities import EntityResolutionError, SceneNames, default_rule, resolve
 from .replay_match import AlignmentReport, frame_alignment, sample_frames, structure, structure_distance
 from .replay_pairing import dataset_pairings, pairing_of
-from .replay_readers import RawEpisode, RawEpisodeReader, open_reader
+from .replay_readers import RawEpisode, RawEpisodeReader, shared_reader
 from .sim import ORIENTATIONS
 from .storage import EpisodeMasks
 
@@ -232,6 +232,13 @@ class StateRenderer:
 # ----------------------------------------------------------------------------- source
 
 
+def aliases_of(ep_meta: dict[str, Any]) -> dict[str, str]:
+    """Entity -> instance name from an episode's metadata: RoboCasa's ``fixture_refs`` (the
+    task's reference names, ``cab``, ``sink``, to the kitchen's fixture names)."""
+    refs = ep_meta.get("fixture_refs") if isinstance(ep_meta, dict) else None
+    return {str(k): str(v) for k, v in refs.items() if isinstance(v, str)} if isinstance(refs, dict) else {}
+
+
 class ReplaySource:
     def __init__(self, params, config: Any) -> None:
         self.params = params
@@ -266,18 +273,19 @@ class ReplaySource:
     def episode_inputs(self, episode: EpisodeInfo, task: Any = None) -> dict[str, Any]:
         """The raw episode this one replays (by index or by actions) and its content: an edit
         of one raw episode invalidates the dataset episode that replays it, no other."""
-        pairing = self.pairing(episode.episode_index)
+        pairing = self.pairing(episode)
         out: dict[str, Any] = {"pairing": pairing.as_dict()}
-        if pairing.raw is not None:
-            out["raw_sha256"] = hashlib.sha256(self.reader().content_digest(pairing.raw)).hexdigest()
         entities = list(task.entities) if task is not None else self._task_entities(episode) or []
         out["entity_prefixes"] = {e: self.params.entities.get(e, "default") for e in sorted(entities)}
+        if pairing.raw is not None:
+            out["raw_sha256"] = hashlib.sha256(self.reader().content_digest(pairing.raw)).hexdigest()
+            out["aliases"] = {e: a for e, a in aliases_of(self.reader().ep_meta(pairing.raw)).items() if e in entities}
         return out
 
     # -- plan time
     def reader(self) -> RawEpisodeReader:
         if self._reader is None:
-            self._reader = open_reader(self.params.format, self.path)
+            self._reader = shared_reader(self.params.format, self.path)
         return self._reader
 
     def dataset(self):
@@ -287,13 +295,15 @@ class ReplaySource:
             self._dataset = source_for(self.config)
         return self._dataset
 
-    def pairing(self, episode: int, source: DatasetSource | None = None) -> Pairing:
+    def pairing(self, episode: int | EpisodeInfo, source: DatasetSource | None = None) -> Pairing:
         """The raw episode a dataset episode replays (``replay_pairing``; decided once per
         process for the whole dataset)."""
         src = source if source is not None else self.dataset()
+        own = getattr(episode, "data_file", None)
+        index = getattr(episode, "episode_index", episode)
         if self._pairings is False:
-            self._pairings = dataset_pairings(self.params, self.reader(), src)
-        return pairing_of(self.params, self.reader(), src, episode, self._pairings)
+            self._pairings = dataset_pairings(self.params, self.reader(), src, own)
+        return pairing_of(self.params, self.reader(), src, index, self._pairings)
 
     def _task_entities(self, episode: EpisodeInfo) -> list[str] | None:
         if self.config.tasks is None:
@@ -351,7 +361,7 @@ class ReplaySource:
                                     episode=ep.episode_index, field=f"cameras.{cam}")
             entities = self._task_entities(ep)
             if entities:
-                self.resolve(scene, sha, entities, pr.raw, ep)
+                self.resolve(scene, sha, entities, pr.raw, ep, aliases_of(reader.ep_meta(pr.raw)))
 
     def _scene_sha(self, key: str) -> str:
         if key not in self._xml_sha:
@@ -368,18 +378,19 @@ class ReplaySource:
                 raise DataError(f"model XML is not well-formed: {e}", file=self.reader().file_of(key), episode=episode, field="model_file") from None
         return self._scenes[sha]
 
-    def resolve(self, scene: SceneNames, sha: str, entities: list[str], key: str, ep: EpisodeInfo) -> tuple[np.ndarray, dict]:
-        """Per-body entity labels of one scene for one task's entities (cached per scene and
-        entity set: one resolution per distinct scene, however many episodes)."""
+    def resolve(self, scene: SceneNames, sha: str, entities: list[str], key: str, ep: EpisodeInfo, aliases: dict[str, str]) -> tuple[np.ndarray, dict]:
+        """Per-body entity labels of one scene for one task's entities (cached per scene,
+        entity set and aliases: one resolution per distinct scene, however many episodes)."""
         overrides = {e: self.params.entities[e] for e in entities if e in self.params.entities}
-        ck = (sha, tuple(entities), tuple(sorted((e, tuple(v)) for e, v in overrides.items())))
+        aliases = {e: a for e, a in aliases.items() if e in entities}
+        ck = (sha, tuple(entities), tuple(sorted((e, tuple(v)) for e, v in overrides.items())), tuple(sorted(aliases.items())))
         if ck not in self._resolved:
             if len(entities) > 255:
                 raise ConfigError("stages.masks: at most 255 entities per task")
             try:
-                self._resolved[ck] = resolve(scene, entities, overrides)
+                self._resolved[ck] = resolve(scene, entities, overrides, aliases)
             except EntityResolutionError as e:
-                hint = "" if e.entity in self.params.entities else f" (rule: {default_rule(e.entity)}); map it with stages.masks.entities.{e.entity}: [<body-name prefix>]"
+                hint = "" if e.entity in self.params.entities else f" (rule: {default_rule(e.entity, aliases.get(e.entity))}); map it with stages.masks.entities.{e.entity}: [<body-name prefix>]"
                 raise DataError(f"task {ep.task!r}: {e} in the scene of raw episode {key}{hint}", file=self.reader().file_of(key),
                                 episode=ep.episode_index, field=f"entities.{e.entity}") from None
         return self._resolved[ck]
@@ -395,7 +406,7 @@ class ReplaySource:
     # -- masks
     def episode_masks(self, source: DatasetSource, episode: EpisodeInfo, views: list[str], entities: list[str], task: Any = None) -> EpisodeMasks:
         ep, p = episode.episode_index, self.params
-        pairing = self.pairing(ep, source)
+        pairing = self.pairing(episode, source)
         report: dict[str, Any] = {"pairing": pairing.as_dict()}
         self.reports[ep] = report
         if pairing.raw is None:
@@ -413,7 +424,7 @@ class ReplaySource:
         sha = hashlib.sha256(raw.model_xml.encode()).hexdigest()
         if sha not in self._scenes:
             self._scenes[sha] = SceneNames.from_model(model)
-        labels_by_body, how = self.resolve(self._scenes[sha], sha, list(entities), key, episode)
+        labels_by_body, how = self.resolve(self._scenes[sha], sha, list(entities), key, episode, aliases_of(raw.ep_meta))
         report["entities"] = how
         lut = entity_lut(model, labels_by_body)
         T, S, off = episode.length, len(raw.states), p.alignment.offset

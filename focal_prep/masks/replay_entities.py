@@ -6,8 +6,12 @@ whole subtrees (a drawer's handle, a fixture's doors):
 - configured prefixes (``stages.masks.entities: {red_cube: [cubeA_]}``): every body whose name
   starts with one of them;
 - otherwise the entity is an instance name, as LIBERO and robosuite name bodies: the body
-  called exactly that, or every body whose name starts with ``<name>_`` (``akita_black_bowl_1``
-  -> ``akita_black_bowl_1_main``; ``_1`` never takes ``_10``);
+  called ``<name>`` or ``<name>_main`` (robosuite's root body of an object or fixture), else
+  every body whose name starts with ``<name>_`` (``akita_black_bowl_1`` ->
+  ``akita_black_bowl_1_main``; ``_1`` never takes ``_10``, RoboCasa's ``obj`` never takes
+  ``obj_container_main``). The instance name is the entity's alias where the episode's metadata
+  gives one (RoboCasa: ``ep_meta["fixture_refs"]``, task reference -> fixture name:
+  ``sink`` -> ``sink_main_group``), else the entity's own name;
 - otherwise a site of that name (a LIBERO region: ``wooden_cabinet_1_top_region``) gives the
   body that holds it (the drawer ``wooden_cabinet_1_cabinet_top``).
 
@@ -81,13 +85,16 @@ class EntityResolutionError(ValueError):
         super().__init__(message)
 
 
-def default_rule(entity: str) -> str:
-    return f"instance name {entity!r} (a body named so or starting with '{entity}_'), else the body holding site {entity!r}"
+def default_rule(entity: str, alias: str | None = None) -> str:
+    n = alias or entity
+    return f"instance name {n!r} (a body named '{n}' or '{n}_main', else starting with '{n}_'), else the body holding site {entity!r}"
 
 
-def resolve(scene: SceneNames, entities: list[str], prefixes: dict[str, list[str]]) -> tuple[np.ndarray, dict[str, dict]]:
+def resolve(scene: SceneNames, entities: list[str], prefixes: dict[str, list[str]], aliases: dict[str, str] | None = None) -> tuple[np.ndarray, dict[str, dict]]:
     """Per body: entity index + 1 (0: none), and per entity how it resolved
-    (``{"rule", "bodies": [names it won]}``). ``prefixes`` are the configured overrides."""
+    (``{"rule", "bodies": [names it won]}``). ``prefixes`` are the configured overrides,
+    ``aliases`` the episode's entity -> instance name map (RoboCasa's fixture references)."""
+    aliases = aliases or {}
     n = len(scene.bodies)
     claims: list[list[tuple[float, int]]] = [[] for _ in range(n)]  # body -> [(specificity, entity index)]
     how: dict[str, dict] = {}
@@ -99,14 +106,17 @@ def resolve(scene: SceneNames, entities: list[str], prefixes: dict[str, list[str
             if not hit:
                 raise EntityResolutionError(e, f"entity {e!r}: no body name starts with {prefixes[e]}")
         else:
-            hit = [(b, len(e) + (0.5 if name == e else 0.0)) for b, name in enumerate(scene.bodies)
-                   if b > 0 and (name == e or name.startswith(e + "_"))]
-            rule = "instance name"
+            inst = aliases.get(e, e)
+            hit = [(b, len(inst) + 0.5) for b, name in enumerate(scene.bodies) if b > 0 and name in (inst, inst + "_main")]
+            rule = "instance name" if inst == e else f"instance name {inst!r} (episode metadata)"
+            if not hit:
+                hit = [(b, float(len(inst))) for b, name in enumerate(scene.bodies) if b > 0 and name.startswith(inst + "_")]
             if not hit and e in scene.sites and scene.sites[e] > 0:
                 b = scene.sites[e]
                 hit, rule = [(b, len(scene.bodies[b]) + 1.0)], f"site {e!r} on body {scene.bodies[b]!r}"
             if not hit:
-                raise EntityResolutionError(e, f"entity {e!r}: no body is named {e!r} or starts with '{e}_', and no site is named {e!r}")
+                what = f"{e!r} (instance {inst!r})" if inst != e else repr(e)
+                raise EntityResolutionError(e, f"entity {what}: no body is named {inst!r} or starts with '{inst}_', and no site is named {e!r}")
         for b, spec in hit:
             claims[b].append((spec, i))
         how[e] = {"rule": rule, "bodies": []}

@@ -44,7 +44,8 @@ class Pairing:
 
 
 _RAW: dict[tuple, ActionIndex | None] = {}
-_DATASET: dict[tuple, tuple[tuple, dict[int, np.ndarray]]] = {}
+_DATASET: dict[tuple, tuple[tuple, dict[int, np.ndarray], dict[str, tuple], tuple]] = {}
+_BUILDS: list[tuple] = []
 _PAIRINGS: dict[tuple, dict[int, Pairing]] = {}
 
 
@@ -64,19 +65,36 @@ def raw_action_index(reader: RawEpisodeReader) -> ActionIndex | None:
     return _RAW[key]
 
 
-def _dataset_actions(source: Any, actions_key: str) -> tuple[tuple, dict[int, np.ndarray]] | None:
+def _dataset_version(source: Any) -> tuple:
+    """What tells a cached action column is stale without touching every data file: the
+    metadata and every folder under ``data/`` (adding or replacing a file changes its folder)."""
+    root = Path(source.root)
+    meta = [root / "meta" / "info.json", root / "meta" / "episodes.jsonl"]
+    dirs = [root / "data", *sorted(p for p in (root / "data").iterdir() if p.is_dir())] if (root / "data").is_dir() else []
+    return tuple((str(p), p.stat().st_size, p.stat().st_mtime_ns) for p in meta + dirs if p.exists())
+
+
+def _dataset_actions(source: Any, actions_key: str, own_file: str | None = None) -> tuple[tuple, dict[int, np.ndarray]] | None:
+    """(version, actions per episode) of the dataset, cached per process. ``own_file``: the
+    data file of the episode asking, checked too (a file rewritten in place)."""
     if actions_key not in getattr(source, "features", {}):
         return None
-    files = source.data_files()
-    stats = tuple((str(p), p.stat().st_size, p.stat().st_mtime_ns) for p in files)
     key = (str(Path(source.root).resolve()), actions_key)
+    version = _dataset_version(source)
     hit = _DATASET.get(key)
-    if hit is None or hit[0] != stats:
+    if hit is not None and own_file is not None and hit[0] == version:
+        p = Path(own_file)
+        if hit[2].get(str(p)) != (p.stat().st_size, p.stat().st_mtime_ns):
+            hit = None
+    if hit is None or hit[0] != version:
+        files = source.data_files()
+        stats = {str(p): (p.stat().st_size, p.stat().st_mtime_ns) for p in files}
         acts = {ep: np.asarray(a, np.float32) for ep, a in source.column_by_episode(actions_key).items()}
         if len(_DATASET) >= 4 and key not in _DATASET:
             _DATASET.pop(next(iter(_DATASET)))
-        _DATASET[key] = hit = (stats, acts)
-    return hit
+        _BUILDS.append(key)
+        _DATASET[key] = hit = (version, acts, stats, (key, len(_BUILDS)))  # the last: this snapshot's identity
+    return hit[3], hit[1]
 
 
 def dataset_actions(source: Any, actions_key: str) -> dict[int, np.ndarray] | None:
@@ -86,11 +104,11 @@ def dataset_actions(source: Any, actions_key: str) -> dict[int, np.ndarray] | No
     return None if hit is None else hit[1]
 
 
-def dataset_pairings(params: Any, reader: RawEpisodeReader, source: Any) -> dict[int, Pairing] | None:
+def dataset_pairings(params: Any, reader: RawEpisodeReader, source: Any, own_file: str | None = None) -> dict[int, Pairing] | None:
     """Every dataset episode's pairing, where the dataset has the action column (matches
     depend on the other episodes: a raw demo claimed twice), computed once per process and
     file versions; None without the column (then each episode pairs on its own)."""
-    hit = _dataset_actions(source, params.actions_key)
+    hit = _dataset_actions(source, params.actions_key, own_file)
     if hit is None:
         return None
     raw_stats = reader.stats() if hasattr(reader, "stats") else tuple(reader.keys())

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import gzip
 import json
+import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -53,6 +54,10 @@ class RawEpisodeReader(Protocol):
         """Where the raw episode lives, for error messages."""
         ...
 
+    def ep_meta(self, key: str) -> dict[str, Any]:
+        """The episode's metadata alone ({} when absent)."""
+        ...
+
     def actions(self, key: str) -> np.ndarray | None:
         """float32 [T, A], or None where the layout keeps no actions."""
         ...
@@ -68,6 +73,14 @@ class RawEpisodeReader(Protocol):
 
 def _natural(key: str) -> tuple:
     return tuple(int(p) if p.isdigit() else p for p in re.split(r"(\d+)", key))
+
+
+def hdf5_files(folder: Path) -> list[Path]:
+    """Every .hdf5/.h5 file below a folder, following symbolic links to folders."""
+    out = []
+    for d, _, names in os.walk(folder, followlinks=True):
+        out += [Path(d) / n for n in names if n.endswith((".hdf5", ".h5")) and (Path(d) / n).is_file()]
+    return out
 
 
 def decode_model_xml(value: Any, *, file: str, key: str) -> str:
@@ -100,8 +113,7 @@ class RobomimicHDF5Reader:
         self._h5py = h5py
         self.path = Path(path)
         if self.path.is_dir():
-            files = sorted((p for p in self.path.rglob("*") if p.suffix in (".hdf5", ".h5") and p.is_file()),
-                           key=lambda p: _natural(p.relative_to(self.path).as_posix()))
+            files = sorted(hdf5_files(self.path), key=lambda p: _natural(p.relative_to(self.path).as_posix()))
             if not files:
                 raise DataError("the replay folder holds no .hdf5 files", file=str(self.path))
             self._prefix = {f: f.relative_to(self.path).with_suffix("").as_posix() + "/" for f in files}
@@ -111,6 +123,7 @@ class RobomimicHDF5Reader:
         else:
             raise DataError("replay HDF5 file not found", file=str(self.path))
         self._files: dict[Path, Any] = {}
+        self.keep_open = True  # False: every call closes the files it opened (a reader shared by a process)
         self._where: dict[str, tuple[Path, str]] = {}  # key -> (file, demo group name)
         self._keys: list[str] = []
         for f in files:
@@ -121,6 +134,18 @@ class RobomimicHDF5Reader:
                 key = self._prefix[f] + d
                 self._where[key] = (f, d)
                 self._keys.append(key)
+            if len(files) > 1:
+                self.close()
+
+    def close(self) -> None:
+        for h in self._files.values():
+            h.close()
+        self._files.clear()
+
+    def _done(self, value):
+        if not self.keep_open:
+            self.close()
+        return value
 
     def _data(self, f: Path):
         if f not in self._files:
@@ -166,33 +191,34 @@ class RobomimicHDF5Reader:
         g = self._group(key)
         if "model_file" not in g.attrs:
             raise DataError("episode has no model_file attribute", file=self.file_of(key), field=f"data/{self._where[key][1]}.model_file")
-        return decode_model_xml(g.attrs["model_file"], file=self.file_of(key), key=f"data/{self._where[key][1]}")
+        return self._done(decode_model_xml(g.attrs["model_file"], file=self.file_of(key), key=f"data/{self._where[key][1]}"))
 
-    def read(self, key: str) -> RawEpisode:
-        g = self._group(key)
-        xml = self.model_xml(key)
-        meta_raw = g.attrs.get("ep_meta", "{}")
+    def ep_meta(self, key: str) -> dict[str, Any]:
+        """The episode's metadata alone (robosuite/RoboCasa ``ep_meta``; {} when absent)."""
+        meta_raw = self._done(self._group(key).attrs.get("ep_meta", "{}"))
         try:
-            ep_meta = json.loads(meta_raw if isinstance(meta_raw, str) else bytes(meta_raw).decode())
+            return json.loads(meta_raw if isinstance(meta_raw, str) else bytes(meta_raw).decode())
         except (ValueError, TypeError) as e:
             raise DataError(f"ep_meta is not JSON: {e}", file=self.file_of(key), field=f"data/{self._where[key][1]}.ep_meta") from None
-        return RawEpisode(key, self.file_of(key), self._states(key), xml, ep_meta)
+
+    def read(self, key: str) -> RawEpisode:
+        return self._done(RawEpisode(key, self.file_of(key), self._states(key), self.model_xml(key), self.ep_meta(key)))
 
     def length(self, key: str) -> int:
         g = self._group(key)
         if "states" not in g:
             raise DataError("episode has no states", file=self.file_of(key), field=self._field(key, "states"))
-        return int(g["states"].shape[0])
+        return self._done(int(g["states"].shape[0]))
 
     def actions(self, key: str) -> np.ndarray | None:
         g = self._group(key)
-        return np.asarray(g["actions"][()], np.float32) if "actions" in g else None
+        return self._done(np.asarray(g["actions"][()], np.float32) if "actions" in g else None)
 
     def content_digest(self, key: str) -> bytes:
         g = self._group(key)
         xml = g.attrs.get("model_file", "")
         xml_b = xml.encode() if isinstance(xml, str) else np.asarray(xml).tobytes()
-        return self._states(key).tobytes() + b"\0" + xml_b
+        return self._done(self._states(key).tobytes() + b"\0" + xml_b)
 
     def stats(self) -> tuple:
         """(path, size, mtime) of every file: what a per-process cache of derived data keys on."""
@@ -241,15 +267,15 @@ class RoboCasaExtrasReader:
         except FileNotFoundError:
             raise DataError("episode has no model.xml.gz", file=str(xml_path)) from None
 
-    def read(self, key: str) -> RawEpisode:
-        d = self._dir(key)
-        meta_path = d / "ep_meta.json"
-        xml = self.model_xml(key)
+    def ep_meta(self, key: str) -> dict[str, Any]:
+        meta_path = self._dir(key) / "ep_meta.json"
         try:
-            ep_meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+            return json.loads(meta_path.read_text()) if meta_path.exists() else {}
         except ValueError as e:
             raise DataError(f"ep_meta is not JSON: {e}", file=str(meta_path)) from None
-        return RawEpisode(key, str(d), self._states(key), xml, ep_meta)
+
+    def read(self, key: str) -> RawEpisode:
+        return RawEpisode(key, str(self._dir(key)), self._states(key), self.model_xml(key), self.ep_meta(key))
 
     def length(self, key: str) -> int:
         return len(self._states(key))
@@ -269,3 +295,31 @@ def open_reader(fmt: str, path: Path) -> RawEpisodeReader:
     if fmt not in READERS:
         raise ConfigError(f"unknown replay format {fmt!r} (known: {sorted(READERS)})")
     return READERS[fmt](path)
+
+
+_OPEN: dict[tuple, RawEpisodeReader] = {}
+
+
+def shared_reader(fmt: str, path: Path) -> RawEpisodeReader:
+    """``open_reader``, one per process, file version and format: a run's units share it
+    instead of listing a large file's episodes again each (h5py handles are never shared across
+    a fork: the process id is part of the key)."""
+    p = Path(path)
+    try:
+        if p.is_dir():
+            files = hdf5_files(p) if fmt == "robomimic-hdf5" else [p, p / "extras"]
+            version = tuple((str(q), q.stat().st_size, q.stat().st_mtime_ns) for q in sorted(files) if q.exists())
+        else:
+            version = (p.stat().st_size, p.stat().st_mtime_ns)
+    except OSError:
+        return open_reader(fmt, p)  # the reader's own named error
+    key = (os.getpid(), fmt, str(p.resolve()), version)
+    if key not in _OPEN:
+        if len(_OPEN) >= 8:
+            _OPEN.pop(next(iter(_OPEN)))
+        r = open_reader(fmt, p)
+        if hasattr(r, "keep_open"):  # hold no HDF5 handle between calls: the file may be edited, the process fork
+            r.keep_open = False
+            r.close()
+        _OPEN[key] = r
+    return _OPEN[key]

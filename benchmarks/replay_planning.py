@@ -85,26 +85,26 @@ def child(n: int) -> None:
     cfg = load_run_config(make(root, n))
     src = source_for(cfg)
     src.episodes()  # warm the filesystem (both sizes alike)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     plan = build_plan(cfg, stage="masks")
-    plan_s = time.perf_counter() - t0
+    plan_s, plan_cpu = time.perf_counter() - t0, time.process_time() - c0
     units = plan.units["masks"]
     assert len(units) == n and all(u.inputs["extra"]["pairing"]["how"] == "exact" for u in units)
     eps = src.episodes()
     sample = eps[:: max(1, n // 50)]  # 50 units of each size
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     for ep in sample:
         rs = ReplaySource(cfg.stages.masks, cfg)  # a new source per unit, as MasksStage.run makes one
-        assert rs.pairing(ep.episode_index, src).raw is not None
-    new_s = (time.perf_counter() - t0) / len(sample)
-    t0 = time.perf_counter()
+        assert rs.pairing(ep, src).raw is not None
+    new_s = (time.process_time() - t0) / len(sample)
+    t0 = time.process_time()
     for ep in sample:  # main at acf3c41: per unit, every raw demo's actions read and hashed again
         rs = ReplaySource(cfg.stages.masks, cfg)
         reader = rs.reader()
         raw = {k: reader.actions(k) for k in reader.keys()}
         assert match_one(ep.episode_index, src.column(ep, "actions"), raw, 1e-4).raw is not None
-    old_s = (time.perf_counter() - t0) / len(sample)
-    print(json.dumps({"n": n, "plan_s": plan_s, "unit_lookup_s": new_s, "unit_lookup_main_s": old_s}))
+    old_s = (time.process_time() - t0) / len(sample)
+    print(json.dumps({"n": n, "plan_s": plan_s, "plan_cpu_s": plan_cpu, "unit_lookup_s": new_s, "unit_lookup_main_s": old_s}))
 
 
 def main() -> None:
@@ -113,13 +113,15 @@ def main() -> None:
     for n in sizes:
         out = subprocess.run([sys.executable, __file__, "--child", str(n)], capture_output=True, text=True, check=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
         rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
-    print(f"{'episodes':>8} {'plan s':>8} {'plan ms/ep':>10} {'unit lookup ms':>15} {'main: unit lookup ms':>21} {'main: per run s':>16}")
+    print("CPU seconds (process time; wall time in brackets: it moves with the machine's load)")
+    print(f"{'episodes':>8} {'plan s':>14} {'plan ms/ep':>10} {'unit lookup ms':>15} {'main: unit lookup ms':>21} {'main: per run s':>16}")
     for r in rows:
         n = r["n"]
-        print(f"{n:8d} {r['plan_s']:8.2f} {1000 * r['plan_s'] / n:10.2f} {1000 * r['unit_lookup_s']:15.2f} {1000 * r['unit_lookup_main_s']:21.2f} {r['unit_lookup_main_s'] * n:16.1f}")
+        print(f"{n:8d} {r['plan_cpu_s']:6.2f} [{r['plan_s']:5.1f}] {1000 * r['plan_cpu_s'] / n:10.2f} {1000 * r['unit_lookup_s']:15.2f} "
+              f"{1000 * r['unit_lookup_main_s']:21.2f} {r['unit_lookup_main_s'] * n:16.1f}")
     if len(rows) >= 2:
         a, b = rows[0], rows[-1]
-        print(f"{b['n']}/{a['n']} episodes = {b['n'] / a['n']:.1f}x: plan time {b['plan_s'] / a['plan_s']:.2f}x, unit lookup {b['unit_lookup_s'] / a['unit_lookup_s']:.2f}x "
+        print(f"{b['n']}/{a['n']} episodes = {b['n'] / a['n']:.1f}x: plan CPU {b['plan_cpu_s'] / a['plan_cpu_s']:.2f}x, unit lookup {b['unit_lookup_s'] / a['unit_lookup_s']:.2f}x "
               f"(main's unit lookup {b['unit_lookup_main_s'] / a['unit_lookup_main_s']:.2f}x)")
 
 

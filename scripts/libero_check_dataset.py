@@ -15,7 +15,6 @@ Usage: python libero_check_dataset.py OUT --recordings DIR [DIR ...] --libero-si
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
 import resource
@@ -31,13 +30,18 @@ ROOT = Path(__file__).resolve().parents[1]
 OPENPI_EPISODES, OPENPI_FRAMES, OPENPI_SIZE = 1693, 273465, 256
 
 
+def recorded_files(recordings: list[Path]) -> list[Path]:
+    files = [f for rec in recordings for f in (rec / "frames").glob("*.npz")]
+    return sorted(files, key=lambda f: (f.stat().st_mtime_ns, f.name))
+
+
 def write_dataset(out: Path, recordings: list[Path]) -> list[dict]:
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    files = sorted(f for rec in recordings for f in (rec / "frames").glob("*.npz"))
-    # openpi's episode order is not the raw files' order: shuffle deterministically
-    files.sort(key=lambda f: hashlib.sha256(f.name.encode()).hexdigest())
+    # openpi's episode order is not the raw files' order: here, the order the rollouts were
+    # recorded in (append-only, so a rerun with more tasks keeps the earlier episodes' units cached)
+    files = recorded_files(recordings)
     first = np.load(files[0])
     h, w = first["agentview"].shape[1:3]
     features = {k: {"dtype": "image", "shape": (h, w, 3), "names": ["height", "width", "channel"]} for k in ("image", "wrist_image")}
@@ -58,11 +62,17 @@ def write_dataset(out: Path, recordings: list[Path]) -> list[dict]:
 def write_config(out: Path, site: Path, recordings: list[Path]) -> Path:
     raw = out / "raw"
     raw.mkdir(exist_ok=True)
+    best: dict[str, Path] = {}  # per suite, the recording that holds most of it (a suite recorded twice is linked once)
     for rec in recordings:
         for suite in (rec / "raw").iterdir() if (rec / "raw").is_dir() else ():
-            link = raw / suite.name
-            if not link.exists():
-                link.symlink_to(suite.resolve())
+            if suite.name not in best or len(list(suite.glob("*.hdf5"))) > len(list(best[suite.name].glob("*.hdf5"))):
+                best[suite.name] = suite.resolve()
+    for name, suite in best.items():
+        link = raw / name
+        if link.is_symlink() and link.resolve() != suite:
+            link.unlink()
+        if not link.exists():
+            link.symlink_to(suite)
     cfg = {
         "dataset": {"root": "dataset", "repo_id": "focal-prep/libero-check"},
         "tasks": str(ROOT / "manifests/libero/libero_tasks.yaml"),
@@ -151,7 +161,11 @@ def main() -> int:
     ap.add_argument("--workers", type=int, default=1)
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
-    if not (args.out / "dataset").exists():
+    have = json.loads((args.out / "episodes.json").read_text()) if (args.out / "episodes.json").exists() else []
+    if [e["file"] for e in have] != [f.stem for f in recorded_files(args.recordings)]:
+        import shutil
+
+        shutil.rmtree(args.out / "dataset", ignore_errors=True)
         episodes = write_dataset(args.out, args.recordings)
         (args.out / "episodes.json").write_text(json.dumps(episodes, indent=1))
     episodes = json.loads((args.out / "episodes.json").read_text())

@@ -138,6 +138,7 @@ def main() -> int:
     ap.add_argument("--tasks", type=int, default=10, help="tasks per suite (10: all)")
     ap.add_argument("--suites", default=",".join(SUITES))
     ap.add_argument("--portable-paths", action="store_true")
+    ap.add_argument("--claims", type=Path, default=None, help="a folder shared by several recorders: each task is recorded by the one that claims it first")
     args = ap.parse_args()
     from libero.libero import benchmark
 
@@ -155,6 +156,12 @@ def main() -> int:
         for task_id in range(min(args.tasks, suite.n_tasks)):
             if (suite_name, task_id) in have:  # a rerun finishes what a killed run left
                 continue
+            if args.claims is not None:
+                args.claims.mkdir(parents=True, exist_ok=True)
+                try:
+                    os.close(os.open(args.claims / f"{suite_name}__{task_id}", os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+                except FileExistsError:
+                    continue
             rec = record_task(suite_name, suite, task_id, args.out, args.size, args.frames, args.portable_paths)
             done["tasks"].append(rec)
             tmp = done_path.with_suffix(".tmp")

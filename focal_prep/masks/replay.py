@@ -139,11 +139,25 @@ def compile_model(xml: str, *, file: str, episode: int | None):
     return _COMPILED[key]
 
 
-def entity_lut(model, labels: np.ndarray) -> np.ndarray:
+def body_entity(model, entities: dict[str, list[str]], aliases: dict[str, str] | None = None) -> tuple[np.ndarray, dict[str, int]]:
+    """Per body: entity index + 1 (0: none), and the bodies each entity won. ``entities``:
+    entity -> configured prefixes (an empty list: the default rule of ``replay_entities``).
+    Kept for callers of the earlier API; ``replay_entities.resolve`` is the rule itself."""
+    names = list(entities)
+    try:
+        label, how = resolve(SceneNames.from_model(model), names, {e: p for e, p in entities.items() if p}, aliases)
+    except EntityResolutionError as e:
+        raise ConfigError(f"stages.masks.entities: {e}") from None
+    return label, {e: len(how[e]["bodies"]) for e in names}
+
+
+def entity_lut(model, labels, *, file: str | None = None, episode: int | None = None) -> np.ndarray:
     """geom id + 1 -> entity index + 1 (uint8; index 0 is "no geom"), from per-body labels
-    (``replay_entities.resolve``)."""
+    (``replay_entities.resolve``), or from an entity -> prefixes map as ``body_entity`` takes."""
+    if isinstance(labels, dict):
+        labels = body_entity(model, labels)[0]
     lut = np.zeros(model.ngeom + 1, np.uint8)
-    lut[1:] = labels[model.geom_bodyid]
+    lut[1:] = np.asarray(labels)[model.geom_bodyid]
     return lut
 
 

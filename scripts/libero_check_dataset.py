@@ -62,17 +62,12 @@ def write_dataset(out: Path, recordings: list[Path]) -> list[dict]:
 def write_config(out: Path, site: Path, recordings: list[Path]) -> Path:
     raw = out / "raw"
     raw.mkdir(exist_ok=True)
-    best: dict[str, Path] = {}  # per suite, the recording that holds most of it (a suite recorded twice is linked once)
-    for rec in recordings:
-        for suite in (rec / "raw").iterdir() if (rec / "raw").is_dir() else ():
-            if suite.name not in best or len(list(suite.glob("*.hdf5"))) > len(list(best[suite.name].glob("*.hdf5"))):
-                best[suite.name] = suite.resolve()
-    for name, suite in best.items():
-        link = raw / name
-        if link.is_symlink() and link.resolve() != suite:
-            link.unlink()
-        if not link.exists():
-            link.symlink_to(suite)
+    for rec in recordings:  # one link per recorded task file (a task recorded twice is linked once)
+        for f in sorted((rec / "raw").glob("*/*.hdf5")) if (rec / "raw").is_dir() else ():
+            link = raw / f.parent.name / f.name
+            link.parent.mkdir(exist_ok=True)
+            if not link.exists() and not link.is_symlink():
+                link.symlink_to(f.resolve())
     cfg = {
         "dataset": {"root": "dataset", "repo_id": "focal-prep/libero-check"},
         "tasks": str(ROOT / "manifests/libero/libero_tasks.yaml"),

@@ -92,7 +92,7 @@ def write_config(out: Path, site: Path, recordings: list[Path]) -> Path:
     return path
 
 
-def report(out: Path, episodes: list[dict], cfg: Path, run_s: float, cpu_s: float) -> dict:
+def report(out: Path, episodes: list[dict], cfg: Path, run_s: float, cpu_s: float, started: float = 0.0) -> dict:
     from focal_prep.config import load_run_config
     from focal_prep.masks.storage import EpisodeMasks
     from focal_prep.sources import source_for
@@ -100,7 +100,7 @@ def report(out: Path, episodes: list[dict], cfg: Path, run_s: float, cpu_s: floa
     c = load_run_config(cfg)
     src = source_for(c)
     last = json.loads((out / "out" / "reports" / "last_run.json").read_text())
-    rows, frames, px = [], 0, None
+    rows, frames, px, ran_frames = [], 0, None, 0
     for ep in src.episodes():
         units = list((out / "out" / "cache" / "masks" / f"ep_{ep.episode_index:06d}").glob("*/masks.npz"))
         row = {"episode": ep.episode_index, "task": ep.task, "suite": episodes[ep.episode_index]["suite"], "frames": ep.length}
@@ -111,6 +111,7 @@ def report(out: Path, episodes: list[dict], cfg: Path, run_s: float, cpu_s: floa
         m = EpisodeMasks.load(units[0])
         qa = json.loads((units[0].parent / "qa.json").read_text())
         frames += ep.length
+        ran_frames += ep.length if units[0].stat().st_mtime >= started else 0  # cached units cost nothing this time
         px = px or ep.cameras["image"].height
         row["first_frame_pixels"] = {v: {e: int(m.get(v, e)[0].sum()) for e in m.entities} for v in ("image", "wrist_image")}
         row["any_frame_pixels"] = {v: {e: int(m.get(v, e).sum()) for e in m.entities} for v in ("image", "wrist_image")}
@@ -125,13 +126,14 @@ def report(out: Path, episodes: list[dict], cfg: Path, run_s: float, cpu_s: floa
     visible_first = [r for r in ok if all(any(r["first_frame_pixels"][v][e] > 0 for v in r["first_frame_pixels"]) for e in r["first_frame_pixels"]["image"])]
     visible_any = [r for r in ok if all(any(r["any_frame_pixels"][v][e] > 0 for v in r["any_frame_pixels"]) for e in r["any_frame_pixels"]["image"])]
     masks_s = last["seconds_per_stage"].get("masks", 0.0)
-    per_frame = masks_s / frames if frames else float("nan")
+    per_frame = cpu_s / ran_frames if ran_frames else float("nan")  # CPU seconds of the whole run per frame it computed
     scale = (OPENPI_SIZE / px) ** 2 if px else 1.0
     summary = {
         "tasks": len({r["task"] for r in rows}), "episodes": len(rows), "accepted": len(ok),
         "excluded": {r["episode"]: r["excluded"] for r in rows if "excluded" in r},
         "entities_non_empty_in_a_view_first_frame": len(visible_first), "entities_non_empty_in_a_view_any_frame": len(visible_any),
-        "frames": frames, "image_px": px, "masks_unit_s": round(masks_s, 1), "s_per_frame": round(per_frame, 4),
+        "frames": frames, "frames_computed_this_run": ran_frames, "image_px": px, "masks_unit_s": round(masks_s, 1),
+        "cpu_s_per_frame": round(per_frame, 4),
         "run_wall_s": round(run_s, 1), "run_cpu_s": round(cpu_s, 1),
         "projection": {
             "openpi_frames": OPENPI_FRAMES, "openpi_px": OPENPI_SIZE,
@@ -174,7 +176,7 @@ def main() -> int:
     if not (args.out / "out" / "reports" / "last_run.json").exists():
         print(f"focal-prep run failed before running any unit (exit {code}); see above", file=sys.stderr)
         return 1
-    rep = report(args.out, episodes, cfg, run_s, cpu_s)
+    rep = report(args.out, episodes, cfg, run_s, cpu_s, t0)
     (args.out / "report.json").write_text(json.dumps(rep, indent=1))
     for r in rep["tasks"]:
         if "excluded" in r:

@@ -189,7 +189,7 @@ def test_fingerprints_follow_the_raw_episode_replayed(scenes):
     """Editing one raw episode invalidates the dataset episode that replays it, no other, in
     both formats and both episode maps."""
     from focal_prep.config import load_run_config
-    from focal_prep.engine import build_plan
+    from focal_prep.engine import build_plan, run_plan
 
     work = scenes.parent / "fp"
     if work.exists():
@@ -213,8 +213,11 @@ def test_fingerprints_follow_the_raw_episode_replayed(scenes):
     episodes = source_for(load_run_config(variant(work, "index"))).episodes()
 
     def fingerprints(name: str) -> dict[int, str]:
-        cfg = variant(work, name, **layouts[name])
-        plan = build_plan(load_run_config(cfg), stage="masks", all_episodes=episodes)
+        cfg = load_run_config(variant(work, name, **layouts[name]))
+        # a masks unit's fingerprint is known once the ingest output it reads exists
+        assert run_plan(build_plan(cfg, stage="ingest", all_episodes=episodes), progress=False).ok
+        plan = build_plan(cfg, stage="masks", all_episodes=episodes)
+        assert not any(u.pending for u in plan.units["masks"])
         return {u.episode: u.fingerprint for u in plan.units["masks"]}
 
     before = {n: fingerprints(n) for n in layouts}

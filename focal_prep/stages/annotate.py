@@ -21,7 +21,7 @@ from ..engine import UnitContext
 from ..errors import DataError
 from ..hashing import sha256_json
 from .annotation_files import ANNOTATION_FILE
-from .common import BackendStage, TaskLookup, task_spec_for
+from .common import BackendStage, TaskLookup, task_manifest, task_spec_for
 
 
 class AnnotateStage(BackendStage):
@@ -41,7 +41,10 @@ class AnnotateStage(BackendStage):
         return {"annotator": make_annotator(p, config).identity(), "review_state": p.review_state}
 
     def check(self, config: RunConfig, episodes) -> None:
-        """Plan time: what the annotator's config names exists (e.g. the VLM's views)."""
+        """Plan time: the task manifest parses and what the annotator's config names exists
+        (e.g. the VLM's views); units are keyed on ingest's output, so nothing else reads the
+        manifest before a unit runs."""
+        task_manifest(config)  # the named error for a missing or malformed manifest
         p = config.stages.annotate
         if p is not None:
             require_installed("stages.annotate.annotator", ANNOTATORS, p)  # before the annotator's module is imported

@@ -22,7 +22,7 @@ from ..engine import UnitContext
 from ..masks import EpisodeMasks, make_mask_source
 from ..math.atoms import MAX_ENTITIES
 from ..errors import DataError
-from .common import MASKS_FILE, BackendStage, TaskLookup, episode_entities, task_spec_for
+from .common import MASKS_FILE, BackendStage, TaskLookup, episode_entities, task_manifest, task_spec_for
 
 
 class MasksStage(BackendStage):
@@ -43,6 +43,7 @@ class MasksStage(BackendStage):
         return {"source": make_mask_source(p, config).identity(), "views": self.views(config), "near_full_fraction": p.near_full_fraction}
 
     def check(self, config: RunConfig, episodes) -> None:
+        task_manifest(config)  # plan time: a missing or malformed manifest is named before any unit runs
         p = config.stages.masks
         require_installed("stages.masks.source", MASK_SOURCES, p)  # before the source's module is imported
         make_mask_source(p, config).check(episodes)

@@ -286,6 +286,8 @@ class _Scheduler:
         """A pending unit's upstream is done: its fingerprint from the outputs it reads."""
         name, ep = key
         u = self.units[key]
+        if ep is None:
+            self._as_planned_exclusions(name)
         digests = self.plan.digests_for(name, self.plan.upstream_units(name, ep), _settled_digests)
         assert digests is not None, f"{name} {u.unit}: upstream not settled"  # bookkeeping bug
         u.inputs, u.fingerprint = self.plan.unit_inputs(name, self.ep_info.get(ep) if ep is not None else None, digests)
@@ -299,6 +301,21 @@ class _Scheduler:
             from .planner import why as why_
 
             u.reason = why_(self.store.latest_other_record(name, u.unit, u.fingerprint), u.inputs)
+
+    def _as_planned_exclusions(self, name: str) -> None:
+        """Before a dataset unit's fingerprint is taken (all the units it reads are settled):
+        each unit it reads of an excluded episode, in a stage after the one that excluded the
+        episode, counts as the planner plans it on the next run: excluded upstream, with the
+        reason of that stage. Whether it ran before the exclusion was known, or learnt of it
+        through another excluded unit (``excluded upstream: excluded upstream: ...``), must
+        not change the dataset unit's fingerprint, nor the release's bytes."""
+        for n in self.specs[name].needs:
+            if self.specs[n].unit != "episode":
+                continue
+            for ep, reason in self.report.excluded.items():
+                u = self.plan.by_episode[n].get(ep)
+                if u is not None and self.rank[n] > self.excluded_rank[ep]:
+                    u.status, u.reason, u.pending, u.digests, u.fingerprint = "excluded", f"excluded upstream: {reason}", False, None, ""
 
     def _start(self, key: Key) -> None:
         name, ep = key

@@ -1,0 +1,85 @@
+"""A second reader's findings in the engine change of issue 24: each test failed on the
+lead's commit 96c4a92 and passes with the fix beside it."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from focal_prep.config import load_run_config
+from focal_prep.engine import build_plan, run_plan
+from focal_prep.engine.executors import LocalProcessExecutor
+
+
+@pytest.fixture(scope="module")
+def finished(demo_release) -> Path:
+    """The session's full run of the synthetic demo (copied before anything is changed)."""
+    return demo_release[0].parent
+
+
+def copy_finished(finished: Path, tmp_path: Path, **top) -> Path:
+    dst = tmp_path / "demo"
+    shutil.copytree(finished, dst, symlinks=True)
+    cfg_path = dst / "run.yaml"
+    raw = yaml.safe_load(cfg_path.read_text())
+    raw.update(top)
+    cfg_path.write_text(yaml.safe_dump(raw))
+    return cfg_path
+
+
+def _edit_sidecar(cfg_path: Path, episode: int, edit) -> None:
+    cfg = load_run_config(cfg_path)
+    f = cfg.path(cfg.stages.masks.sidecar) / f"episode_{episode:06d}.npz"
+    with np.load(f) as z:
+        arrays = {k: edit(z[k]) for k in z.files}
+    np.savez_compressed(f, **arrays)
+
+
+# ----------------------------------------------------------------------------- exclusions and dataset units
+
+
+def test_an_episode_excluded_at_masks_leaves_stats_cached_on_the_next_run(finished, tmp_path):
+    """An episode excluded at masks: its pool unit learnt it through geometry's exclusion and
+    was given the reason 'excluded upstream: excluded upstream: ...', which the stats unit's
+    fingerprint hashed; the next plan says 'excluded upstream: ...' once, so stats (and a
+    release) planned to run again after every run with an exclusion."""
+    cfg_path = copy_finished(finished, tmp_path, on_bad_episode="exclude")
+    _edit_sidecar(cfg_path, 1, lambda a: a[:10])  # 10 frames of 38: masks finds bad input
+    plan = build_plan(load_run_config(cfg_path), until="stats")
+    report = run_plan(plan, progress=False)
+    assert report.ok and sorted(report.excluded) == [1] and "sidecar has 10 frames" in report.excluded[1], report.describe()
+    again = build_plan(load_run_config(cfg_path), until="stats")
+    assert again.counts("stats") == {"cached": 1}, again.describe()
+    assert plan.unit("pool", 1).reason == again.unit("pool", 1).reason == f"excluded upstream: {report.excluded[1]}"
+
+
+def test_an_exclusion_after_a_later_stage_finished_leaves_the_release_cached(finished, tmp_path):
+    """Episode 1's geometry is excluded after its motion unit (which does not read geometry)
+    has finished: the release's fingerprint read that motion unit's output, while the next
+    plan counts it excluded upstream (every later stage of an excluded episode is): the
+    release planned to run again, and the release folder of that version exists."""
+    cfg_path = copy_finished(finished, tmp_path, on_bad_episode="exclude")
+    raw = yaml.safe_load(cfg_path.read_text())
+    raw["stages"]["release"]["version"] = "2"
+    cfg_path.write_text(yaml.safe_dump(raw))
+
+    def blank_first_frame(a):
+        a = a.copy()
+        a[0] = 0
+        return a
+
+    _edit_sidecar(cfg_path, 1, blank_first_frame)  # episode 1's masks change: its teachers run again
+    cfg = load_run_config(cfg_path)
+    out = cfg.path(cfg.output_root)
+    (out / "motion-records-before").write_text(str(len(list((out / "cache/motion/ep_000001").glob("*/record.json")))))
+    plan = build_plan(cfg)
+    plan.specs = [s.model_copy(update={"impl": "tests.engine_review_stages:GeometryExcludedAfterMotion"}) if s.name == "geometry" else s for s in plan.specs]
+    report = run_plan(plan, LocalProcessExecutor(2), progress=False)
+    assert report.ok, report.describe()
+    assert sorted(report.excluded) == [1] and {r.stage for r in report.results if r.status == "ok"} >= {"motion", "release"}
+    again = build_plan(load_run_config(cfg_path))
+    assert again.counts("stats") == {"cached": 1} and again.counts("release") == {"cached": 1}, again.describe()

@@ -3,7 +3,10 @@ lead's commit 96c4a92 and passes with the fix beside it."""
 
 from __future__ import annotations
 
+import os
 import shutil
+import signal
+import time
 from pathlib import Path
 
 import numpy as np
@@ -83,3 +86,51 @@ def test_an_exclusion_after_a_later_stage_finished_leaves_the_release_cached(fin
     assert sorted(report.excluded) == [1] and {r.stage for r in report.results if r.status == "ok"} >= {"motion", "release"}
     again = build_plan(load_run_config(cfg_path))
     assert again.counts("stats") == {"cached": 1} and again.counts("release") == {"cached": 1}, again.describe()
+
+
+# ----------------------------------------------------------------------------- the local workers
+
+
+def test_a_worker_that_died_while_idle_charges_no_unit_a_retry(demo_copy):
+    """A worker killed while it held no unit (the OOM killer picks the idle worker that keeps
+    a large model) was handed the next unit, which then failed as 'worker died' and used one
+    of its retries."""
+    from focal_prep.engine.runner import RunReport, _task
+
+    cfg = load_run_config(demo_copy())
+    plan = build_plan(cfg, until="ingest")
+    spec = plan.spec("ingest").model_copy(update={"impl": "tests.review_stages:NoopIngest"})  # a unit that does nothing
+    units = plan.units["ingest"]
+
+    def task(u):
+        return _task(plan, spec, u, plan.store.unit_dir("ingest", u.unit, u.fingerprint), plan.episode_info, {"ingest": {}}, RunReport(), "")
+
+    def result():
+        deadline = time.monotonic() + 600
+        while time.monotonic() < deadline:
+            got = ex.poll(1.0)
+            if got:
+                return got
+        raise AssertionError("no result")
+
+    ex = LocalProcessExecutor(1)
+    ex.start([spec], {"ingest": 2})
+    try:
+        ex.submit(task(units[0]))
+        (first,) = result()
+        assert first.status == "ok", first.message
+        os.kill(first.worker["pid"], signal.SIGKILL)
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            try:
+                os.kill(first.worker["pid"], 0)
+            except ProcessLookupError:
+                break
+            time.sleep(0.05)
+        assert ex.free_slots(spec) == 1
+        ex.submit(task(units[1]))
+        (second,) = result()
+        assert second.status == "ok", second.message
+        assert second.worker["pid"] != first.worker["pid"]
+    finally:
+        ex.abort()

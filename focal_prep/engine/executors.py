@@ -459,9 +459,17 @@ class LocalProcessExecutor(Executor):
                 return False
         return True
 
+    def _prune(self) -> None:
+        """Forget workers that died while they held no unit (the OOM killer picks the idle
+        worker that keeps a large model): a fresh one takes the place of each, and no unit is
+        charged a retry for a death it did not see."""
+        for w in [w for w in self._pool if not w.held and not w.proc.is_alive()]:
+            self._bury(w)
+
     def _place(self, spec: StageSpec) -> _Worker | None:
         """A worker with room for one unit of ``spec``: one that ran the stage before (its
         model is built), else any, else a new one while fewer than N exist."""
+        self._prune()
         fits = [w for w in self._pool if self._room(w, spec)]
         if fits:
             return min(fits, key=lambda w: (spec.name not in w.stages_seen, len(w.held), w.index))
@@ -470,6 +478,7 @@ class LocalProcessExecutor(Executor):
         return None
 
     def free_slots(self, spec: StageSpec) -> int:
+        self._prune()
         if any(self._room(w, spec) for w in self._pool):
             return 1
         if len(self._pool) < self.workers and self._room(_Worker(-1, None, None, self._next_gpu()), spec):

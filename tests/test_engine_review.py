@@ -3,9 +3,11 @@ lead's commit 96c4a92 and passes with the fix beside it."""
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import signal
+import socket
 import time
 from pathlib import Path
 
@@ -16,6 +18,8 @@ import yaml
 from focal_prep.config import load_run_config
 from focal_prep.engine import build_plan, run_plan
 from focal_prep.engine.executors import LocalProcessExecutor
+from focal_prep.engine.lease import Holder, boot_id
+from focal_prep.engine.store import UnitStore
 
 
 @pytest.fixture(scope="module")
@@ -134,3 +138,61 @@ def test_a_worker_that_died_while_idle_charges_no_unit_a_retry(demo_copy):
         assert second.worker["pid"] != first.worker["pid"]
     finally:
         ex.abort()
+
+
+# ----------------------------------------------------------------------------- leases
+
+
+def _pid_namespace() -> str:
+    return os.readlink("/proc/self/ns/pid")
+
+
+def _a_pid_that_does_not_run_here() -> int:
+    pid = 2**22 - 7
+    while True:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return pid
+        except PermissionError:
+            pass
+        pid -= 1
+
+
+@pytest.mark.skipif(not Path("/proc/self/ns/pid").exists(), reason="no pid namespaces here (not Linux)")
+def test_a_live_run_in_another_container_on_this_host_keeps_its_claims(tmp_path):
+    """Two containers on one machine with host networking (usual for NCCL on GPU nodes)
+    share the host name and the boot id but not the process ids: a run in the other one was
+    judged by a pid that does not exist here, found dead while its heartbeat renewed its
+    lease, and its claims were broken, its temporaries removed and its lease deleted."""
+    store = UnitStore(tmp_path)
+    other = {"run_id": "20260101T000000-0c0a7a17", "host": socket.gethostname(), "boot_id": boot_id(), "pid": _a_pid_that_does_not_run_here(),
+             "start": 1, "ttl_s": 600.0, "since": time.time(), "command": "focal-prep run", "pid_namespace": "pid:[1]"}
+    assert other["pid_namespace"] != _pid_namespace()
+    lease = store.root / ".leases" / f"{other['run_id']}.json"
+    lease.parent.mkdir(parents=True)
+    lease.write_text(json.dumps(other))  # renewed just now
+    claim = store.claim_path("ep_000000")
+    claim.parent.mkdir(parents=True)
+    claim.write_text(json.dumps(other))
+    tmp = store.unit_parent("geometry", "ep_000000") / f".tmp-abc-r{other['run_id']}-p{other['pid']}-x1"
+    tmp.mkdir(parents=True)
+
+    st = store.claim_state("ep_000000")
+    assert st.alive, st.why
+    assert store.claim("ep_000000", Holder.me("20260101T000001-00000001", 60)) is not None  # not taken over
+    assert store.clean_temporaries("geometry") == 0 and tmp.exists()
+    assert store.clean_dead_leases() == 0 and lease.exists()
+    old = time.time() - 3600  # its heartbeat stopped an hour ago: expired, taken over
+    os.utime(lease, (old, old))
+    assert not store.claim_state("ep_000000").alive
+    # a lease of this run's own pid namespace is still judged by its process; so is one
+    # written before the namespace was kept, whose dead claim is taken over
+    me = Holder.me("20260101T000001-00000001", 60)
+    for gone in (dict(other, run_id="20260101T000000-00000de1", pid_namespace=_pid_namespace()),
+                 {k: v for k, v in other.items() if k != "pid_namespace"} | {"run_id": "20260101T000000-00000de2"}):
+        (store.root / ".leases" / f"{gone['run_id']}.json").write_text(json.dumps(gone))
+        claim.write_text(json.dumps(gone))
+        assert not store.claim_state("ep_000000").alive
+        assert store.claim("ep_000000", me) is None and store.claim_state("ep_000000").holder == me
+        store.release_claim("ep_000000", me)

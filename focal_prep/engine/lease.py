@@ -7,8 +7,10 @@ holds refers to its lease by ``run_id``: its claims on units (``.claims/``), the
 folders its workers write (``.tmp-<name>-r<run_id>-...``), the release it commits. So one
 question decides them all: is that lease alive?
 
-- On the lease's own host (same host name and boot id): alive while its process runs (the
-  start time tells a reused pid from the original one). A different boot id: dead.
+- On the lease's own host (same host name and boot id) and in its pid namespace: alive while
+  its process runs (the start time tells a reused pid from the original one). A different
+  boot id: dead. Another pid namespace of this host (a container that shares the host's name,
+  as with host networking): judged as from another host, since its pids are not ours to see.
 - From any other host: alive until its file's modification time plus its TTL has passed
   (the heartbeat keeps moving it). A new head node after a cluster loss thus takes over a
   dead head node's claims once they expire, without being told.
@@ -45,6 +47,14 @@ def boot_id() -> str:
         return "unknown"
 
 
+def pid_namespace() -> str:
+    """This process's pid namespace (Linux: ``pid:[<inode>]``), or "" when unknown."""
+    try:
+        return os.readlink("/proc/self/ns/pid")
+    except OSError:
+        return ""
+
+
 def process_start(pid: int) -> int | None:
     """The start time of ``pid`` in clock ticks since boot (Linux), or None if unknown: a pid
     reused by another process has another start time."""
@@ -70,18 +80,19 @@ class Holder:
     ttl_s: float
     since: float
     command: str = ""
+    pid_namespace: str = ""  # "" (unknown, or written before it was kept): this host's own
 
     @classmethod
     def me(cls, run_id: str, ttl_s: float, command: str = "") -> "Holder":
         pid = os.getpid()
-        return cls(run_id, socket.gethostname(), boot_id(), pid, process_start(pid), float(ttl_s), time.time(), command)
+        return cls(run_id, socket.gethostname(), boot_id(), pid, process_start(pid), float(ttl_s), time.time(), command, pid_namespace())
 
     @classmethod
     def from_json(cls, d: Any) -> "Holder":
         if not isinstance(d, dict):
             raise ValueError("not a mapping")
         return cls(str(d["run_id"]), str(d["host"]), str(d["boot_id"]), int(d["pid"]), None if d.get("start") is None else int(d["start"]),
-                   float(d["ttl_s"]), float(d["since"]), str(d.get("command", "")))
+                   float(d["ttl_s"]), float(d["since"]), str(d.get("command", "")), str(d.get("pid_namespace", "")))
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -93,9 +104,9 @@ class Holder:
 def holder_alive(h: Holder, renewed: float, now: float | None = None) -> tuple[bool, str]:
     """(alive, why) for a holder whose lease file was last renewed at ``renewed`` (its mtime)."""
     now = time.time() if now is None else now
-    if h.host == socket.gethostname():
-        if h.boot_id != boot_id():
-            return False, "its host has rebooted since"
+    if h.host == socket.gethostname() and h.boot_id != boot_id():
+        return False, "its host has rebooted since"
+    if h.host == socket.gethostname() and h.pid_namespace in ("", pid_namespace()):
         if not pid_alive(h.pid):
             return False, "its process is gone"
         if h.start is not None and process_start(h.pid) not in (None, h.start):

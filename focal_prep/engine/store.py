@@ -197,7 +197,14 @@ class UnitStore:
             now = path.read_bytes()
         except FileNotFoundError:
             return
-        if st.holder is None or json.loads(now or b"null") == st.holder.to_json():
+        if st.holder is None:
+            path.unlink(missing_ok=True)
+            return
+        try:  # compared as holders: a claim written by a version with fewer fields is the same claim
+            same = Holder.from_json(json.loads(now)) == st.holder
+        except (ValueError, KeyError, TypeError):
+            same = False  # it changed since it was read
+        if same:
             path.unlink(missing_ok=True)
 
     def claim_state(self, key: str, now: float | None = None) -> ClaimState | None:

@@ -196,3 +196,25 @@ def test_a_live_run_in_another_container_on_this_host_keeps_its_claims(tmp_path)
         assert not store.claim_state("ep_000000").alive
         assert store.claim("ep_000000", me) is None and store.claim_state("ep_000000").holder == me
         store.release_claim("ep_000000", me)
+
+
+# ----------------------------------------------------------------------------- fingerprints
+
+
+def test_video_backend_auto_keys_the_decoding_stages_on_the_decoder_it_resolves_to(demo_copy, monkeypatch):
+    """Under ``video_backend: auto`` frames decode with torchcodec when it loads (a system
+    FFmpeg is installed) and PyAV otherwise. Ingest's parameters record which; its
+    fingerprint used to chain into the teachers', but they now key on ingest's output, which
+    is the same either way: a decoder switch re-ran ingest and left every teacher's result,
+    computed from the other decoder's pixels, cached."""
+    from focal_prep.sources import decode
+
+    cfg = load_run_config(demo_copy(**{"dataset.video_backend": "auto"}))
+    base = {}
+    for loads in (False, True):
+        monkeypatch.setattr(decode, "torchcodec_available", lambda loads=loads: loads)
+        plan = build_plan(cfg)
+        base[loads] = {s: plan.base[s][1] for s in plan.selected}
+    changed = {s for s in base[False] if base[False][s] != base[True][s]}
+    assert {"ingest", "geometry", "motion"} <= changed, changed
+    assert not changed & {"annotate", "masks", "pool", "stats", "release"}, changed  # they decode no frame (manual annotator, sim masks)

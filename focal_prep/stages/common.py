@@ -7,6 +7,7 @@ re-run when the annotators' code changes.
 
 from __future__ import annotations
 
+import importlib
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -128,9 +129,17 @@ def read_masks(unit_dir: Path) -> EpisodeMasks:
 
 
 def decode_libraries(config: RunConfig) -> list[str]:
-    """The libraries that decode a dataset's frames (their versions change the pixels)."""
+    """The libraries that decode a dataset's frames (their versions change the pixels). Under
+    ``video_backend: auto`` torchcodec only when it loads, for then it is the decoder: a
+    decoder switch (a system FFmpeg installed or gone) changes the fingerprints of the stages
+    that decode, which no longer chain on ingest's (whose parameters record the switch)."""
     vb = config.dataset.video_backend
-    return ["av", "pillow"] + (["torchcodec"] if vb in ("torchcodec", "auto") else [])
+    if vb == "auto":
+        # by name: only the decoding stages ask, and DECODER_MODULE (which imports it) is in
+        # their code already; a static import would put the decoder in every stage's code
+        decode = importlib.import_module("focal_prep.sources.decode")
+        vb = "torchcodec" if decode.torchcodec_available() else "pyav"
+    return ["av", "pillow"] + (["torchcodec"] if vb == "torchcodec" else [])
 
 
 def check_finite(arr: np.ndarray, what: str, episode: int, frames: list[int] | np.ndarray) -> None:

@@ -95,6 +95,14 @@ def test_an_exclusion_after_a_later_stage_finished_leaves_the_release_cached(fin
 # ----------------------------------------------------------------------------- the local workers
 
 
+def _dead(pid: int) -> bool:
+    """Gone, or a zombie (a killed worker stays one until its parent joins it)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] in ("Z", "X")
+    except OSError:
+        return True
+
+
 def test_a_worker_that_died_while_idle_charges_no_unit_a_retry(demo_copy):
     """A worker killed while it held no unit (the OOM killer picks the idle worker that keeps
     a large model) was handed the next unit, which then failed as 'worker died' and used one
@@ -124,12 +132,8 @@ def test_a_worker_that_died_while_idle_charges_no_unit_a_retry(demo_copy):
         (first,) = result()
         assert first.status == "ok", first.message
         os.kill(first.worker["pid"], signal.SIGKILL)
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            try:
-                os.kill(first.worker["pid"], 0)
-            except ProcessLookupError:
-                break
+        deadline = time.monotonic() + 600
+        while not _dead(first.worker["pid"]) and time.monotonic() < deadline:
             time.sleep(0.05)
         assert ex.free_slots(spec) == 1
         ex.submit(task(units[1]))

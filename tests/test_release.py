@@ -231,10 +231,17 @@ def test_validity_rule_violation(rel_copy):
 
 def test_fingerprints_checked_against_config(demo_release, demo_src, tmp_path):
     cfg_path, rel = demo_release
-    changed = copy_demo(demo_src, tmp_path / "changed", **{"stages.geometry.audit.rows": [[0, 5], [1, 0]], "stages.motion.audit.rows": [[0, 5]], "horizon": 8})
+    # the same output root (its caches hold the upstream outputs later stages are keyed on)
+    changed = copy_demo(demo_src, tmp_path / "changed", **{"stages.geometry.audit.rows": [[0, 5], [1, 0]], "stages.motion.audit.rows": [[0, 5]],
+                                                           "horizon": 12, "output_root": str(cfg_path.parent / "out")})
     f = failed(verify_release(rel, config=changed))
     assert "config matches the release's: the config differs from the one recorded in the manifest" in f
-    assert any(x.startswith("stage fingerprints match the config and dataset: differ for: motion") for x in f)
+    # motion's own inputs changed; what reads motion's output waits for it to be computed
+    assert any(x.startswith("stage fingerprints match the config and dataset: differ for: motion; cannot be checked for: pool, stats, release") for x in f), f
+    # a fresh output root: fingerprints keyed on upstream outputs cannot be known, and verify says so
+    fresh = copy_demo(demo_src, tmp_path / "fresh")
+    f = failed(verify_release(rel, config=fresh))
+    assert any(x.startswith("stage fingerprints match the config and dataset: cannot be checked for: annotate") and "run `focal-prep run`" in x for x in f), f
 
 
 def test_numpy_reader(demo_release):

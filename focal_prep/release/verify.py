@@ -414,9 +414,12 @@ def _check_fingerprints(rep: VerifyReport, man: dict[str, Any], config_path: Pat
     resolved = cfg.resolved()
     rep.add("config matches the release's", sha256_json(resolved) == man["config_sha256"], "" if sha256_json(resolved) == man["config_sha256"] else "the config differs from the one recorded in the manifest")
     plan = build_plan(cfg)
-    mismatched = []
+    mismatched, unknown = [], []
     for stage, fps in man["stage_fingerprints"].items():
         units = plan.units.get(stage, [])
+        if any(u.pending for u in units):  # keyed on upstream outputs this config's output root does not hold
+            unknown.append(stage)
+            continue
         if plan.spec(stage).unit == "episode":
             now = {"episodes_column": fingerprint_column(stage), "digest": episode_fingerprints_digest(sorted((u.episode, u.fingerprint) for u in units))}
         else:
@@ -424,6 +427,12 @@ def _check_fingerprints(rep: VerifyReport, man: dict[str, Any], config_path: Pat
         if now != fps:
             mismatched.append(stage)
     rel = plan.units.get("release", [])
-    if rel and rel[0].fingerprint != man["release_fingerprint"]:
+    if rel and rel[0].pending:
+        unknown.append("release")
+    elif rel and rel[0].fingerprint != man["release_fingerprint"]:
         mismatched.append("release")
-    rep.add("stage fingerprints match the config and dataset", not mismatched, f"differ for: {', '.join(mismatched)}" if mismatched else "")
+    detail = [f"differ for: {', '.join(mismatched)}"] if mismatched else []
+    if unknown:  # a later stage's fingerprint is keyed on its upstream's output, which must be in the cache
+        detail.append(f"cannot be checked for: {', '.join(unknown)} (their upstream outputs are not in {cfg.path(cfg.output_root)}; "
+                      "run `focal-prep run` with this config, or verify with the config whose output root built the release)")
+    rep.add("stage fingerprints match the config and dataset", not detail, "; ".join(detail))

@@ -120,3 +120,19 @@ def test_a_detection_labelled_as_another_entity_does_not_correct_a_visible_track
     assert calls[-1] == (10, {0: "mask", 1: "mask"})  # both go on with their own masks
     assert {e.track for e in r.events if e.kind == "switch" and e.frame == 10} == {0, 1}  # and are flagged
     assert identity_metrics(r.masks, truth)["id_switches"] == 0
+
+
+def test_a_label_that_names_no_entity_better_never_re_acquires_a_track_seen_before():
+    """Look-alikes: "cube" fits "red cube" and "blue cube" alike. It may give a track its first
+    mask (frame 0), but once red was seen and lost, a "cube" elsewhere (another cube) is not red."""
+    T = 31
+    red, blue, grey = _square(T, 2, 2), _square(T, 20, 20), _square(T, 2, 20)
+    red[5:] = False  # red leaves the view for good
+    grey[:5] = False  # a third cube the task does not name appears
+    cube_at = {"red": (2, 2, 8, 8), "blue": (20, 20, 26, 26), "grey": (2, 20, 8, 26)}
+    det = ScriptedDetector({0: [Detection(cube_at["red"], 0.9, "cube"), Detection(cube_at["blue"], 0.9, "blue cube")],
+                            **{k: [Detection(cube_at["blue"], 0.9, "blue cube"), Detection(cube_at["grey"], 0.9, "cube")] for k in (10, 20, 30)}})
+    r = track_episode(T, (32, 32), ["red cube", "blue cube"], [0, 10, 20, 30], det, _static_propagator([red, blue, grey]))
+    assert [e.frame for e in r.events if e.track == 0 and e.kind == "acquired"] == [0]  # first mask from "cube"; never again
+    assert r.masks[0][:5].any(axis=(1, 2)).all() and not r.masks[0][5:].any()  # red while it is there, then nothing (not grey)
+    assert identity_metrics(r.masks, [red, blue])["id_switches"] == 0

@@ -23,14 +23,19 @@ Then the detections are matched one-to-one to the tracks (Hungarian algorithm on
 * a visible track may take a detection that overlaps its mask's box by ``min_iou`` (IoU, or
   ``overlap_weight`` x intersection over the smaller box, for partly occluded objects) *and* holds
   ``min_mask_coverage`` of its propagated mask's pixels (mask gating), or, when the mask drifted
-  off, a detection whose label fits it best lying inside its box grown by ``grow``; score = IoU +
-  ``label_weight`` x label similarity + ``proximity_weight`` x closeness. A match whose label fits
+  off, a detection whose label fits it best lying inside its box grown by ``grow``, or a detection
+  where a detection last confirmed it (box IoU ``min_iou``: a resting object stays where it was
+  while its propagated mask drifts off it); score = the larger of the IoUs with the propagated and
+  the confirmed box + ``label_weight`` x label similarity + ``proximity_weight`` x closeness. A match whose label fits
   another track better (a swapped label, or a mask drifted onto a neighbour) is no correction:
   the track goes on with its own propagated mask and is flagged (``switch``), so a label never
   re-assigns a visible track;
 * only a lost track (empty mask) is re-acquired: by a detection whose label resembles its phrase
-  by ``min_label_similarity``, or that lies where the track was last confirmed (box IoU
-  ``min_iou``) with a label that fits no other track better, and that overlaps no visible track;
+  by ``min_label_similarity`` and names it better than any other phrase (a track never seen yet:
+  at least as well; "cube" for three cubes names none, so a look-alike never hands one cube's
+  identity to another), or that lies where the track was last confirmed (box IoU ``min_iou``)
+  with a label that fits no other track better, and that overlaps no visible track, nor lies
+  where a visible track was last confirmed;
   score = ``label_weight`` x similarity + ``last_seen_weight`` x IoU with the last-seen box.
   Hysteresis: a re-acquisition by label alone (not where the track was last seen) must be seen at
   the same place on ``hysteresis`` keyframes in a row, so a lone false positive takes nothing.
@@ -40,7 +45,8 @@ re-acquires lost objects); an unmatched visible track is re-prompted with its ow
 mask (the track continues); an unmatched lost track stays empty until a later keyframe. When
 a track is (re-)acquired at keyframe k > 0, it is also propagated *backward* from k over the
 previous window (from the keyframe before its first sighting when hysteresis deferred it),
-filling the frames where it was empty.
+filling the frames where it was empty; a backward mask that jumped to another object (the same
+``jump_frame`` test, run backward) fills nothing from the jump on.
 """
 
 from __future__ import annotations
@@ -183,10 +189,13 @@ def mask_in_box(mask: np.ndarray, box: Box) -> float:
 
 
 def associate(detections: Sequence[Detection], track_boxes: Sequence[Box | None], phrases: Sequence[str], params: AssociationParams,
-              last_boxes: Sequence[Box | None] | None = None, track_masks: Sequence[np.ndarray] | None = None) -> list[Match]:
+              last_boxes: Sequence[Box | None] | None = None, track_masks: Sequence[np.ndarray] | None = None,
+              confirmed_boxes: Sequence[Box | None] | None = None) -> list[Match]:
     """One-to-one matching of detections to tracks (see the module docstring for the rules).
     ``last_boxes``: where each lost track was last seen (objects rarely move far while hidden);
-    ``track_masks``: the propagated masks, whose pixels a detection must hold to correct a track."""
+    ``track_masks``: the propagated masks, whose pixels a detection must hold to correct a track;
+    ``confirmed_boxes``: where each visible track was last corrected by a detection (a resting
+    object stays there while its propagated mask drifts)."""
     nd, nt = len(detections), len(track_boxes)
     if nd == 0 or nt == 0:
         return []
@@ -198,8 +207,12 @@ def associate(detections: Sequence[Detection], track_boxes: Sequence[Box | None]
     if track_masks is not None:  # mask gating: the detection holds most of the propagated mask
         cover = np.array([[mask_in_box(m, d.box) if tb is not None else 0.0 for m, tb in zip(track_masks, track_boxes)] for d in detections])
         near = np.where(cover >= params.min_mask_coverage, near, 0.0)
-    # a detection on a visible track is that track's: it never re-acquires a lost one
-    on_visible = (near[:, visible] >= params.min_iou).any(axis=1) if visible.any() else np.zeros(nd, bool)
+    anchor = np.zeros((nd, nt))
+    if confirmed_boxes is not None:
+        anchor = np.array([[box_iou(d.box, cb) if tb is not None else 0.0 for cb, tb in zip(confirmed_boxes, track_boxes)] for d in detections])
+    anchored = anchor >= params.min_iou  # where the visible track was last confirmed, however far its mask drifted
+    # a detection on a visible track (or where it was last confirmed) is that track's: it never re-acquires a lost one
+    on_visible = ((near >= params.min_iou) | anchored)[:, visible].any(axis=1) if visible.any() else np.zeros(nd, bool)
     # the label fits this track at least as well as any other
     other_best = np.array([[max((lab[d, o] for o in range(nt) if o != t), default=0.0) for t in range(nt)] for d in range(nd)])
     label_ok = (lab >= params.min_label_similarity) & (lab >= other_best)
@@ -209,10 +222,16 @@ def associate(detections: Sequence[Detection], track_boxes: Sequence[Box | None]
     last = np.zeros((nd, nt))
     if last_boxes is not None:
         last = np.array([[box_iou(d.box, lb) for lb in last_boxes] for d in detections])
-    # by place only when the label fits no other track better (a detection labelled as another entity never takes a lost track)
-    reacquire = ((lab >= params.min_label_similarity) | ((last >= params.min_iou) & (other_best <= lab))) & ~on_visible[:, None]
-    allowed = np.where(visible[None, :], (near >= params.min_iou) | close, reacquire)
-    score = np.where(visible[None, :], iou + params.label_weight * lab + params.proximity_weight * grown,
+    # a lost track is re-acquired by place only when the label fits no other track better (a
+    # detection labelled as another entity never takes a lost track); by label: a track never seen
+    # yet by a label that fits it at least as well as any other, a track seen before only by a label
+    # that names it better than any other ("cube" for three cubes names none of them: taking it
+    # would hand one cube's identity to another)
+    never_seen = np.ones(nt, bool) if last_boxes is None else np.array([lb is None for lb in last_boxes])
+    by_label = (lab >= params.min_label_similarity) & np.where(never_seen[None, :], lab >= other_best, lab > other_best)
+    reacquire = (by_label | ((last >= params.min_iou) & (other_best <= lab))) & ~on_visible[:, None]
+    allowed = np.where(visible[None, :], (near >= params.min_iou) | close | anchored, reacquire)
+    score = np.where(visible[None, :], np.maximum(iou, anchor) + params.label_weight * lab + params.proximity_weight * grown,
                      params.label_weight * lab + params.last_seen_weight * last)
     score = np.where(allowed, score, -1.0)
     rows, cols = _max_assignment(score)
@@ -331,7 +350,8 @@ def track_episode(
             predicted[t] = None
             res.events.append(KeyframeEvent(k, t, "switch"))
         last_seen = [confirmed[t] if predicted[t] is None else None for t in range(nt)]
-        matches = associate(dets, predicted, phrases, params, last_seen, [masks[t][k] for t in range(nt)])
+        on_view = [confirmed[t] if predicted[t] is not None else None for t in range(nt)]
+        matches = associate(dets, predicted, phrases, params, last_seen, [masks[t][k] for t in range(nt)], on_view)
         prompts: dict[int, Prompt] = {}
         matched = {m.track: m for m in matches}
         back_from: dict[int, int] = {}  # re-acquired track -> index of the keyframe its backward fill starts from
@@ -375,6 +395,11 @@ def track_episode(
             for j in sorted({back_from.get(t, i - 1) for t in back}):  # one reverse window per start keyframe
                 start = ks[j]
                 for t, m in propagate(start, k, {t: p for t, p in back.items() if back_from.get(t, i - 1) == j}, True).items():
+                    if params.clear_jumps:  # backward too, a mask that jumped to another object is no evidence from the jump on
+                        m = m.copy()
+                        f = jump_frame(m[::-1], [masks[o][start : k + 1][::-1] for o in range(nt) if o != t], 0, k - start, params)
+                        if f is not None:
+                            m[: k - start - f + 1] = False
                     empty = ~masks[t][start : k + 1].reshape(k + 1 - start, -1).any(axis=1)
                     masks[t][start : k + 1][empty] = m[empty]
         if prompts:

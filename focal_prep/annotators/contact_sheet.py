@@ -4,11 +4,13 @@ A VLM reads one sheet of 12 tiles for far fewer vision tokens than 12 separate f
 burned-in number lets it answer in the episode's own frame numbers. The same tiles, with the
 subtask boundaries drawn, make the review PNG a person checks.
 
-Pure index math (``sample_frame_indices``) is separate from drawing.
+Pure index math (``sample_frame_indices``) is separate from drawing. Drawing is thread-safe
+(the VLM annotator renders several episodes at once in one process): fonts are per thread.
 """
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -33,26 +35,34 @@ def sample_frame_indices(length: int, fps: float, sample_fps: float, max_frames:
     return idx
 
 
+_FONTS = threading.local()  # a FreeType face must not be drawn with from two threads at once
+
+
 def _font(size: int):
     from PIL import ImageFont
 
-    try:
-        return ImageFont.load_default(size=size)
-    except TypeError:  # Pillow without FreeType: the fixed bitmap font
-        return ImageFont.load_default()
+    fonts = _FONTS.__dict__.setdefault("by_size", {})
+    if size not in fonts:
+        try:
+            fonts[size] = ImageFont.load_default(size=size)
+        except TypeError:  # Pillow without FreeType: the fixed bitmap font
+            fonts[size] = ImageFont.load_default()
+    return fonts[size]
 
 
-def make_tiles(views: dict[str, np.ndarray], indices: list[int], tile_size: int) -> list["Image.Image"]:
-    """One tile per sampled frame: the views (uint8 [T, H, W, 3] each) side by side, each scaled
-    to ``tile_size`` high, the frame number in the top-left corner on a black box."""
+def make_tiles(views: dict[str, np.ndarray], indices: list[int], tile_size: int, sampled: bool = False) -> list["Image.Image"]:
+    """One tile per sampled frame: the views side by side, each scaled to ``tile_size`` high,
+    the frame number in the top-left corner on a black box. ``views``: uint8 [T, H, W, 3] per
+    view (whole episodes), or with ``sampled`` uint8 [len(indices), H, W, 3] (only the sampled
+    frames, in the order of ``indices``: ``DatasetSource.frames(..., indices=)``)."""
     from PIL import Image, ImageDraw
 
     font = _font(max(10, tile_size // 8))
     tiles = []
-    for f in indices:
+    for row, f in enumerate(indices):
         parts = []
         for arr in views.values():
-            im = Image.fromarray(np.ascontiguousarray(arr[f]))
+            im = Image.fromarray(np.ascontiguousarray(arr[row if sampled else f]))
             w = max(1, round(im.width * tile_size / im.height))
             parts.append(im.resize((w, tile_size), Image.Resampling.BILINEAR))
         tile = Image.new("RGB", (sum(p.width for p in parts), tile_size))
@@ -112,7 +122,7 @@ def review_sheet(tiles: list["Image.Image"], indices: list[int], starts: list[in
 
 
 def png_bytes(image: "Image.Image") -> bytes:
-    """PNG without metadata or timestamps: same pixels, same bytes."""
+    """PNG without metadata or timestamps: same pixels, same bytes (review sheets on disk)."""
     import io
 
     buf = io.BytesIO()
@@ -120,8 +130,17 @@ def png_bytes(image: "Image.Image") -> bytes:
     return buf.getvalue()
 
 
-def write_review_png(path: Path, tiles: list["Image.Image"], indices: list[int], starts: list[int], columns: int, labels: list[str] | None = None) -> Path:
-    from ..atomic import write_bytes_atomic
+def request_png_bytes(image: "Image.Image") -> bytes:
+    """PNG for a request (lossless: the server decodes the same pixels). OpenCV's encoder with
+    the "up" filter at zlib level 1: a fifth of the CPU of Pillow's level 6 (adaptive filters)
+    for a ~30 % larger payload, and it releases the GIL, so episodes rendered side by side in
+    threads encode in parallel."""
+    import cv2
 
-    write_bytes_atomic(path, png_bytes(review_sheet(tiles, indices, starts, columns, labels)))
-    return path
+    opts = [cv2.IMWRITE_PNG_COMPRESSION, 1]
+    if hasattr(cv2, "IMWRITE_PNG_FILTER"):  # OpenCV >= 4.10
+        opts += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP]
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(np.asarray(image.convert("RGB"))[:, :, ::-1]), opts)
+    if not ok:  # pragma: no cover - OpenCV fails only on an empty image
+        raise ValueError(f"cannot encode a {image.size} image as PNG")
+    return buf.tobytes()

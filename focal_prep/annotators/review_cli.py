@@ -191,6 +191,6 @@ def _write_sheets(cfg: RunConfig, anns: dict[int, tuple[AnnotationRecord, bool]]
         rec = anns[ep.episode_index][0]
         idx = sample_frame_indices(ep.length, ep.fps, v.sample_fps if v else 2.0, v.max_frames if v else 48)
         idx = sorted(set(idx) | set(rec.starts))  # every boundary frame gets its own tile
-        tiles = make_tiles({k: src.frames(ep, k) for k in views}, idx, v.tile_size if v else 128)
+        tiles = make_tiles({k: src.frames(ep, k, indices=idx) for k in views}, idx, v.tile_size if v else 128, sampled=True)
         path = write_review_png(out / f"ep_{ep.episode_index:06d}.png", tiles, idx, rec.starts, 8)
         print(f"wrote {path}")

@@ -2,7 +2,8 @@
 
 ``DatasetSource.episodes()`` builds the episode index (length, fps, task text, cameras and
 image sizes, a content fingerprint per episode). ``DatasetSource.frames()`` decodes one
-camera of one whole episode in a single batched pass. The dataset folder is never written.
+camera of one whole episode in a single batched pass (or only the frames asked for). The
+dataset folder is never written.
 
 Layouts:
 - v3.0: many episodes per ``data/chunk-*/file-*.parquet`` and per video file; episode
@@ -370,16 +371,26 @@ class DatasetSource:
         except Exception as e:
             raise DataError(f"cannot read column as numbers: {e}", file=ep.data_file, episode=ep.episode_index, field=key) from None
 
-    def frames(self, ep: EpisodeInfo, key: str) -> np.ndarray:
-        """All frames of one camera of one episode, uint8 [T, H, W, 3], in one batched decode."""
+    def frames(self, ep: EpisodeInfo, key: str, indices: list[int] | None = None) -> np.ndarray:
+        """All frames of one camera of one episode, uint8 [T, H, W, 3], in one batched decode;
+        with ``indices``, only those frames, in that order: uint8 [len(indices), H, W, 3] (the
+        same bytes as the whole decode's rows; frames in between are not converted, and
+        skipped where the video allows)."""
         cam = ep.cameras.get(key) or self.camera(key)
         if cam.storage == "video":
             path, t0, _ = ep.video_files[key]
             fn = decode.decode_video_torchcodec if self.video_backend == "torchcodec" else decode.decode_video
-            arr = fn(path, t0, ep.length, ep.fps, self.tolerance_s, episode=ep.episode_index)
+            arr = fn(path, t0, ep.length, ep.fps, self.tolerance_s, episode=ep.episode_index, indices=indices)
         else:
             tbl = self.table(ep, [key])
-            arr = decode.decode_embedded_images(tbl[key].to_pylist(), file=ep.data_file, episode=ep.episode_index, field=key)
+            cells = tbl[key]
+            if indices is not None:
+                bad = [i for i in indices if not 0 <= i < len(cells)]
+                if bad or not indices:
+                    raise DataError(f"frame {bad[0]} is outside the episode (0..{len(cells) - 1})" if bad else "no frames asked for",
+                                    file=ep.data_file, episode=ep.episode_index, field=key)
+                cells = cells.take(pa.array(indices, pa.int64()))
+            arr = decode.decode_embedded_images(cells.to_pylist(), file=ep.data_file, episode=ep.episode_index, field=key, frame_numbers=indices)
         if arr.shape[1:3] != (cam.height, cam.width):
             raise DataError(
                 f"frames are {arr.shape[2]}x{arr.shape[1]} but info.json says {cam.width}x{cam.height}",

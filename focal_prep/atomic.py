@@ -63,7 +63,10 @@ def fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-def write_bytes_atomic(path: str | Path, data: bytes) -> None:
+def write_bytes_atomic(path: str | Path, data: bytes, durable: bool = True) -> None:
+    """``data`` under ``path`` in one rename (a unique temporary name: safe from several threads
+    at once). ``durable=False`` skips the fsync, for caches whose reader checks what it reads
+    (a file lost to a power cut costs a recomputation, never a wrong result)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -71,8 +74,9 @@ def write_bytes_atomic(path: str | Path, data: bytes) -> None:
         os.fchmod(fd, FILE_MODE)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
+            if durable:
+                f.flush()
+                os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -84,8 +88,8 @@ def dumps_json(obj: Any) -> bytes:
     return (json.dumps(obj, indent=2, sort_keys=True, ensure_ascii=False) + "\n").encode()
 
 
-def write_json_atomic(path: str | Path, obj: Any) -> None:
-    write_bytes_atomic(path, dumps_json(obj))
+def write_json_atomic(path: str | Path, obj: Any, durable: bool = True) -> None:
+    write_bytes_atomic(path, dumps_json(obj), durable)
 
 
 def npz_bytes(arrays: Mapping[str, np.ndarray], compress: bool = True) -> bytes:

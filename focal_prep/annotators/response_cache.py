@@ -5,6 +5,9 @@ indices, prompt version and template hash, the rendered request text, model iden
 sampling parameters, and for a re-prompt the earlier answer and its validation error), so a
 rerun makes no request and gets the same bytes. Only successful HTTP/model responses are
 stored: a timeout or a 5xx is never written, so it cannot become a cached "exclusion".
+
+Entries are written atomically but not fsync'd: ``get`` checks the format and the key of what
+it reads, so an entry lost or damaged by a power cut costs one request, never a wrong answer.
 """
 
 from __future__ import annotations
@@ -36,12 +39,14 @@ class ResponseCache:
             entry = json.loads(p.read_text())
         except FileNotFoundError:
             return None
-        except (json.JSONDecodeError, OSError):
+        except (ValueError, OSError):  # JSON or UTF-8 errors
             return None  # a damaged entry costs one request, never a wrong answer
-        if entry.get("format") != CACHE_FORMAT or entry.get("key") != key:
+        if not isinstance(entry, dict) or entry.get("format") != CACHE_FORMAT or entry.get("key") != key:
+            return None
+        if not isinstance(entry.get("response"), dict) or not isinstance(entry["response"].get("text"), str):
             return None
         return entry
 
     def put(self, key: str, parts: dict[str, Any], response: dict[str, Any]) -> None:
         """``response`` = {"text": ..., "model": ..., "usage": ...} of a request that succeeded."""
-        write_json_atomic(self.path(key), {"format": CACHE_FORMAT, "key": key, "parts": parts, "response": response})
+        write_json_atomic(self.path(key), {"format": CACHE_FORMAT, "key": key, "parts": parts, "response": response}, durable=False)

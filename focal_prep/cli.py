@@ -87,8 +87,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         from .engine.ray_executor import RayExecutor
 
         executor = RayExecutor.from_config(cfg.executor, pool_size=args.workers if args.workers > 1 else None)
+    from .annotators.vlm_spawn import servers_for_run
+
     try:
-        report = run_plan(plan, executor, progress=not (args.quiet or args.quiet_logs))
+        # `stages.annotate.spawn`: VLM servers for this run, stopped however it ends
+        with servers_for_run(plan, executor, notify=None if args.quiet_logs else lambda msg: print(f"focal-prep: {msg}", file=sys.stderr, flush=True)) as run_with:
+            report = run_plan(plan, run_with, progress=not (args.quiet or args.quiet_logs))
     except KeyboardInterrupt:
         print("interrupted: finished units are kept; run the same command again to finish the rest", file=sys.stderr)
         return 130

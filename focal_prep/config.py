@@ -144,6 +144,30 @@ class VLMSamplingParams(Strict):
     seed: int = 0
 
 
+class VLMSpawnParams(Strict):
+    """Servers that ``focal-prep run`` starts on this machine's loopback before the annotate
+    units run and stops after the run (also on Ctrl-C, an error, or the run being killed):
+    ``count`` processes serving the annotator's ``model`` folder, server i on 127.0.0.1:port+i."""
+
+    server: Literal["vllm", "transformers", "command"] = Field(
+        "vllm", description="vllm: `vllm serve`; transformers: `transformers serve`; command: `command` below (SGLang, a script)"
+    )
+    count: int = Field(1, ge=1, le=64, description="server processes")
+    port: int = Field(8000, ge=1024, le=65535, description="server i listens on 127.0.0.1:port+i")
+    gpus_per_server: int | None = Field(None, ge=0, description="server i sees GPUs i*N..i*N+N-1 of this machine's (CUDA_VISIBLE_DEVICES); None: all")
+    executable: str | None = Field(None, description="vllm / transformers executable (default: beside this Python, else on PATH); vLLM usually lives in its own environment")
+    args: list[str] = Field(default_factory=list, description="extra arguments, e.g. [--max-model-len, '16384']")
+    command: list[str] | None = Field(None, description="server `command`: the command line; {host}, {port} and {model} are filled in")
+    env: dict[str, str] = Field(default_factory=dict, description="extra environment variables of the server processes")
+    startup_timeout_s: float = Field(900.0, gt=0, description="until every server answers GET /v1/models")
+
+    @model_validator(mode="after")
+    def _command(self) -> "VLMSpawnParams":
+        if (self.server == "command") != (self.command is not None):
+            raise ValueError("`command` goes with server: command (and only there)")
+        return self
+
+
 class VLMAnnotatorParams(AnnotateCommon):
     model_requests_per_episode: ClassVar[int] = 1
 
@@ -151,8 +175,9 @@ class VLMAnnotatorParams(AnnotateCommon):
     backend: Literal["openai", "transformers"] = Field(
         "openai", description="openai: any OpenAI-compatible server (vLLM, SGLang, transformers serve, hosted); transformers: in-process"
     )
-    model: str = Field(description="openai: the served model name; transformers: a local from_pretrained folder (relative to the config)")
-    base_url: str | None = Field(None, description="openai: e.g. http://127.0.0.1:8000/v1")
+    model: str = Field(description="openai: the served model name (with `spawn`: a local folder); transformers: a local from_pretrained folder (relative to the config)")
+    base_url: str | list[str] | None = Field(None, description="openai: e.g. http://127.0.0.1:8000/v1, or a list of servers (requests go round-robin)")
+    spawn: VLMSpawnParams | None = Field(None, description="openai: servers `focal-prep run` starts and stops (instead of base_url)")
     api_key_env: str | None = Field(None, description="openai: NAME of the environment variable holding the API key (never the key)")
     prompt: str = Field("vlm_subtasks_v1", description="prompt template in focal_prep/annotators/prompts/")
     views: list[str] = Field(min_length=1, description="camera keys tiled side by side in each contact-sheet tile")
@@ -170,18 +195,50 @@ class VLMAnnotatorParams(AnnotateCommon):
     sampling: VLMSamplingParams = VLMSamplingParams()
     snap_tolerance_frames: int = Field(3, ge=0, description="a boundary this close to a gripper event is snapped to it (0: off)")
     gripper: GripperEventsParams | None = Field(None, description="gripper signal for snapping (None: no snapping)")
-    concurrency: int = Field(4, ge=1, description="requests in flight at once, per process")
-    timeout_s: float = Field(120.0, gt=0)
-    max_retries: int = Field(3, ge=0, description="retries with backoff on 429/5xx/timeouts")
+    max_concurrency: int = Field(
+        16, ge=1, le=1024,
+        description="openai: requests in flight at once per worker process (episodes annotated side by side); transformers: one at a time",
+    )
+    timeout_s: float = Field(120.0, gt=0, description="one request's limit on one server; then it moves to the next")
+    max_retries: int = Field(3, ge=0, description="retries of a request after 429/5xx/timeouts/connection errors, each on the next server, with backoff")
     device: Literal["auto", "cpu", "cuda"] = "auto"
+
+    @model_validator(mode="before")
+    @classmethod
+    def _old_names(cls, data: Any) -> Any:
+        if isinstance(data, dict) and "concurrency" in data:  # the name before max_concurrency
+            data = dict(data)
+            old = data.pop("concurrency")
+            data.setdefault("max_concurrency", old)
+        return data
 
     @model_validator(mode="after")
     def _backend_needs(self) -> "VLMAnnotatorParams":
-        if self.backend == "openai" and not self.base_url:
-            raise ValueError("backend 'openai' needs `base_url` (e.g. http://127.0.0.1:8000/v1)")
+        if self.backend == "openai" and not self.base_url and self.spawn is None:
+            raise ValueError("backend 'openai' needs `base_url` (e.g. http://127.0.0.1:8000/v1) or `spawn` (servers focal-prep starts)")
+        if self.spawn is not None and self.base_url:
+            raise ValueError("`spawn` starts the servers and knows their URLs: leave `base_url` out")
+        if self.spawn is not None and self.backend != "openai":
+            raise ValueError("`spawn` starts OpenAI-compatible servers: it needs backend 'openai'")
+        if isinstance(self.base_url, list) and (not self.base_url or len(set(self.base_url)) != len(self.base_url)):
+            raise ValueError("base_url: a list of distinct server URLs (at least one)")
         if self.api_key_env is not None and not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", self.api_key_env):
             raise ValueError("api_key_env is the NAME of an environment variable (letters, digits, _), never the key itself")
         return self
+
+    @property
+    def base_urls(self) -> list[str]:
+        """The servers requests go to, in round-robin order (spawned: 127.0.0.1:port+i)."""
+        if self.spawn is not None:
+            return [f"http://127.0.0.1:{self.spawn.port + i}/v1" for i in range(self.spawn.count)]
+        if not self.base_url:
+            return []
+        return [self.base_url] if isinstance(self.base_url, str) else list(self.base_url)
+
+    def unit_concurrency(self) -> int:
+        """Annotate units one worker process runs at once (threads; the engine honours it): a
+        served model answers many requests at once, an in-process model one at a time."""
+        return self.max_concurrency if self.backend == "openai" else 1
 # --- end vlm annotator -------------------------------------------------------------------
 
 

@@ -19,7 +19,14 @@ Masks exist only for the task manifest's entities: an open-vocabulary phrase tha
 of them flags the episode with "no mask for entity X: add it to the task manifest".
 
 Responses are cached by content (``response_cache``), so a rerun makes no request and writes
-the same bytes; a failed request raises ``VLMRequestError`` and is never cached.
+the same bytes; a failed request raises ``VLMRequestError`` and is never cached. Only the
+sampled frames are decoded, and only when a request is actually sent.
+
+Throughput: one episode is one annotate unit; the engine runs ``params.unit_concurrency()``
+units of one worker process at once in threads (``max_concurrency`` for a served model), so
+requests to the servers overlap. Everything here is thread-safe: the annotator holds no
+mutable state but its counters (locked), the backend is shared per process and bounds the
+requests in flight, the response cache writes each entry atomically under a unique name.
 """
 
 from __future__ import annotations
@@ -289,7 +296,12 @@ class VLMAnnotator:
         }
 
     def check(self, episodes: list[EpisodeInfo]) -> None:
-        """Plan time: the configured views are cameras of every episode."""
+        """Plan time: the configured views are cameras of every episode; what ``spawn`` names
+        (server program, model folder, GPUs) exists."""
+        if self.p.spawn is not None:
+            from .vlm_spawn import check_spawn
+
+            check_spawn(self.p, self.config)
         for ep in episodes:
             missing = [v for v in self.p.views if v not in ep.cameras]
             if missing:
@@ -330,14 +342,16 @@ class VLMAnnotator:
         return even_starts(len(task.subtasks), episode.length), "even"
 
     def contact_sheets(self, source: DatasetSource, episode: EpisodeInfo, frames: list[int]):
+        """(tiles, sheets) of the sampled ``frames``; only those frames are decoded."""
         missing = [v for v in self.p.views if v not in episode.cameras]
         if missing:
             raise DataError(f"views {missing} (stages.annotate.views) are not cameras of the dataset (it has {sorted(episode.cameras)})", episode=episode.episode_index)
-        views = {v: source.frames(episode, v) for v in self.p.views}
-        tiles = make_tiles(views, frames, self.p.tile_size)
+        views = {v: source.frames(episode, v, indices=frames) for v in self.p.views}
+        tiles = make_tiles(views, frames, self.p.tile_size, sampled=True)
         return tiles, pack_sheets(tiles, self.p.tiles_per_sheet, self.p.sheet_columns)
 
     def _ask(self, key_parts: dict[str, Any], request) -> str:
+        """The answer for ``request`` from the cache, else from the backend (then cached)."""
         key = cache_key(key_parts)
         if self.cache is not None and (hit := self.cache.get(key)) is not None:
             self.counter.add("cached")
@@ -353,7 +367,7 @@ class VLMAnnotator:
         return resp["text"]
 
     def annotate(self, source: DatasetSource, episode: EpisodeInfo, task: TaskSpec) -> AnnotationRecord:
-        from .vlm_backends import ChatRequest
+        from .vlm_backends import ChatRequest, Sheets
 
         ep, T, n = episode.episode_index, episode.length, len(task.subtasks)
         if T < n:
@@ -364,10 +378,10 @@ class VLMAnnotator:
             return self._flagged(source, episode, task, ident, [], [f"sampling at {self.p.sample_fps} fps gives {len(frames)} frames for {n} subtasks: raise sample_fps"])
         schema = answer_schema(task, self.p.vocabulary)
         text = render_prompt(self.template, task, T, frames, self.p.views, self.p.vocabulary, schema)
-        _, sheets = self.contact_sheets(source, episode, frames)
+        sheets = Sheets(lambda: self.contact_sheets(source, episode, frames)[1])  # rendered only for a request
         events = self._gripper_events(source, episode)
         base_key = {"episode": episode.fingerprint, "frames": frames, "prompt": [self.p.prompt, self.template_sha256], "text_sha256": sha256_bytes(text.encode()),
-                    "model": {k: ident[k] for k in ident if k in ("backend", "model", "checkpoint_sha256")}, "sampling": ident["sampling"],
+                    "model": {k: ident[k] for k in ident if k in ("backend", "model", "checkpoint_sha256", "server")}, "sampling": ident["sampling"],
                     "structured_output": ident["structured_output"], "sheets": [self.p.tile_size, self.p.tiles_per_sheet, self.p.sheet_columns, list(self.p.views)]}
         request = ChatRequest(sheets, text, schema)
         attempts: list[dict[str, Any]] = []
@@ -401,28 +415,3 @@ class VLMAnnotator:
         validate_record(rec, task)
         log.warning("episode %d flagged for review: %s", episode.episode_index, rec.validation["reason"], extra={"stage": "annotate", "episode": episode.episode_index})
         return rec
-
-
-def annotate_episodes(annotator: VLMAnnotator, source: DatasetSource, items: list[tuple[EpisodeInfo, TaskSpec]], progress: bool = True) -> list[AnnotationRecord | Exception]:
-    """Annotate many episodes with at most ``concurrency`` requests in flight and a progress bar
-    of requests done / cached / failed. A failed episode's slot holds its exception."""
-    from concurrent.futures import ThreadPoolExecutor
-
-    from tqdm import tqdm
-
-    out: list[AnnotationRecord | Exception] = [None] * len(items)  # type: ignore[list-item]
-    bar = tqdm(total=len(items), desc="vlm annotate", unit="ep", disable=not progress)
-
-    def one(i: int) -> None:
-        ep, task = items[i]
-        try:
-            out[i] = annotator.annotate(source, ep, task)
-        except Exception as e:  # reported per episode; the caller decides
-            out[i] = e
-        bar.update(1)
-        bar.set_postfix(annotator.counter.snapshot())
-
-    with ThreadPoolExecutor(max_workers=annotator.p.concurrency) as pool:
-        list(pool.map(one, range(len(items))))
-    bar.close()
-    return out

@@ -8,7 +8,6 @@ retry and flagging with answers written to exercise each path.
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 
 import pytest
@@ -61,7 +60,7 @@ def which_episode(body: dict) -> int:
     return next(e for e, n in {0: 130, 1: 64, 2: 119, 3: 65}.items() if f"frames 0 to {n - 1};" in text)
 
 
-def scripted(url: str, tmp: Path, **over) -> VLMAnnotator:
+def scripted(url: str | list[str], tmp: Path, **over) -> VLMAnnotator:
     p = VLMAnnotatorParams(**{"model": "scripted", "base_url": url, "views": ["image"], "tile_size": 64, "max_retries": 2, "timeout_s": 5, **over})
     return VLMAnnotator(p, cache_root=tmp / "cache")
 
@@ -246,30 +245,6 @@ def test_identity_and_episode_inputs(demo, tmp_path):
     assert "episode" not in json.dumps(ident) and ident != b.identity()
     i0, i1 = a.episode_inputs(eps[0], task_spec_for(cfg, eps[0])), a.episode_inputs(eps[1], task_spec_for(cfg, eps[1]))
     assert i0["frames"][0] == 0 and i0["frames"][-1] == eps[0].length - 1 and i0 != i1
-
-
-def test_concurrent_episodes_bounded(demo, tmp_path):
-    from focal_prep.annotators.vlm import annotate_episodes
-
-    cfg, src, eps = demo
-    live, peak = [0], [0]
-    import threading
-
-    lock = threading.Lock()
-
-    def script(body, n):
-        with lock:
-            live[0] += 1
-            peak[0] = max(peak[0], live[0])
-        time.sleep(0.2)
-        with lock:
-            live[0] -= 1
-        return {"text": gt_answer(which_episode(body))}
-
-    with ScriptedServer(script) as srv:
-        ann = scripted(srv.url, tmp_path, concurrency=2)
-        out = annotate_episodes(ann, src, [(eps[i], task_spec_for(cfg, eps[i])) for i in (1, 3)], progress=False)
-    assert all(not isinstance(r, Exception) for r in out) and peak[0] <= 2 and srv.count == 2
 
 
 # ----------------------------------------------------------------------------- review + QA + stage

@@ -41,18 +41,22 @@ def test_server_pool_round_robin_cooldown_and_backoff():
     now = [100.0]
     pool = ServerPool(3, base_delay_s=0.5, max_delay_s=4.0, clock=lambda: now[0])
     assert [pool.pick()[0] for _ in range(4)] == [0, 1, 2, 0]  # round-robin
-    assert pool.failed(1) == 0.5 and pool.failed(1) == 1.0  # exponential per server
+    assert pool.failed(1) == 0.5 and pool.failed(1) == 0.5 and pool.failures(1) == 1  # failures while it cools count once
+    now[0] += 1.0
+    assert pool.failed(1) == 1.0  # the next spell: exponential per server
     assert [pool.pick()[0] for _ in range(3)] == [2, 0, 2]  # 1 cools down
     assert pool.pick(tried={2})[0] == 0  # a retry prefers a server it has not tried
-    pool.failed(0, retry_after_s=3.0)  # the server's Retry-After wins
-    pool.failed(2)
+    assert pool.failed(0, retry_after_s=3.0) == 3.0  # the server's Retry-After wins
+    assert pool.failed(2) == 0.5
     i, wait = pool.pick()  # every server cooling: wait for the first ready one (the backoff)
     assert (i, wait) == (2, 0.5)
     now[0] += 1.0
     assert pool.pick()[0] in (1, 2) and pool.pick(tried={1, 2})[0] in (1, 2)  # 0 still cooling (3 s)
     pool.succeeded(1)
     assert pool.failed(1) == 0.5  # a success resets the backoff
-    assert pool.failed(2) == 1.0 and [pool.failed(2) for _ in range(4)][-1] == 4.0  # capped
+    for expect in (1.0, 2.0, 4.0, 4.0):  # each once the last cool-down is over; capped
+        now[0] += 10
+        assert pool.failed(2) == expect
 
 
 def test_max_concurrency_unit_concurrency_and_old_name():

@@ -55,8 +55,10 @@ def save_tiny_sam2_video(path: Path, seed: int = 0, size: int = 128) -> Path:
     return Path(path)
 
 
-def save_tiny_sam3_video(path: Path, seed: int = 0, size: int = 112) -> Path:
-    """Tiny SAM 3 video (detector + tracker) with thresholds at 0 so random weights yield objects."""
+def save_tiny_sam3_video(path: Path, seed: int = 0, size: int = 112, max_num_objects: int | None = None) -> Path:
+    """Tiny SAM 3 video (detector + tracker) with thresholds at 0 so random weights yield objects.
+    ``max_num_objects`` caps the objects tracked at once (random weights detect every query on
+    every frame, and each tracked object costs a tracker pass per frame)."""
     import torch
     from transformers import CLIPTokenizer, Sam2VideoVideoProcessor, Sam3ImageProcessor, Sam3VideoConfig, Sam3VideoModel, Sam3VideoProcessor
 
@@ -89,7 +91,8 @@ def save_tiny_sam3_video(path: Path, seed: int = 0, size: int = 112) -> Path:
         memory_attention_rope_feat_sizes=[s // 14, s // 14], memory_encoder_hidden_size=h, mask_downsampler_embed_dim=h,
         memory_fuser_embed_dim=h, memory_fuser_intermediate_dim=64, memory_fuser_num_layers=1,
     )
-    cfg = Sam3VideoConfig(detector_config=det, tracker_config=trk, low_res_mask_size=32, score_threshold_detection=0.0, new_det_thresh=0.0)
+    cfg = Sam3VideoConfig(detector_config=det, tracker_config=trk, low_res_mask_size=32, score_threshold_detection=0.0, new_det_thresh=0.0,
+                          **({"max_num_objects": max_num_objects} if max_num_objects is not None else {}))
     Sam3VideoModel(cfg).eval().save_pretrained(path)
     tok = CLIPTokenizer(vocab=vocab, merges=merges, unk_token="<|endoftext|>", bos_token="<|startoftext|>", eos_token="<|endoftext|>", pad_token="<|endoftext|>")
     size_d = {"height": s, "width": s}

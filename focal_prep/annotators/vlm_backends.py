@@ -23,6 +23,7 @@ of a process (``make_backend``) and are thread-safe: the engine runs up to
 from __future__ import annotations
 
 import base64
+import logging
 import os
 import threading
 import time
@@ -36,6 +37,8 @@ if TYPE_CHECKING:
     from PIL import Image
 
     from ..config import VLMAnnotatorParams
+
+log = logging.getLogger("focal_prep")
 
 
 class VLMRequestError(FocalPrepError):
@@ -130,13 +133,21 @@ class ServerPool:
             return pick, wait
 
     def failed(self, i: int, retry_after_s: float | None = None) -> float:
-        """Cool server ``i`` down; returns for how long."""
+        """Cool server ``i`` down; returns for how long. Failures of requests that were already
+        out when it began cooling (many threads hit one overloaded server at once) count once."""
         with self._lock:
+            now = self.clock()
+            if self._until[i] > now and retry_after_s is None:
+                return self._until[i] - now
             self._fails[i] += 1
             delay = retry_after_s if retry_after_s is not None else self.base * 2 ** (self._fails[i] - 1)
             delay = max(0.0, min(self.cap, delay))
-            self._until[i] = max(self._until[i], self.clock() + delay)
-            return delay
+            self._until[i] = max(self._until[i], now + delay)
+            return self._until[i] - now
+
+    def failures(self, i: int) -> int:
+        with self._lock:
+            return self._fails[i]
 
     def succeeded(self, i: int) -> None:
         with self._lock:
@@ -225,15 +236,15 @@ class OpenAIBackend:
                     raise VLMRequestError(f"{where}: model not found ({self._served_models(i)}): {e.message}") from None
                 except oa.APITimeoutError:
                     last = (where, f"no answer within {self.p.timeout_s} s", "")
-                    self.pool.failed(i)
+                    self._cool(i, last[1])
                 except oa.APIConnectionError as e:
                     last = (where, "server unreachable", f" ({e.__cause__ or e})")
-                    self.pool.failed(i)
+                    self._cool(i, last[1])
                 except oa.APIStatusError as e:
                     if not retryable_status(e.status_code):
                         raise VLMRequestError(f"{where}: HTTP {e.status_code}: {e.message}") from None
                     last = (where, f"HTTP {e.status_code}", f": {e.message}")
-                    self.pool.failed(i, _retry_after(e))
+                    self._cool(i, last[1], _retry_after(e))
                 else:
                     self.pool.succeeded(i)
                     break
@@ -244,6 +255,13 @@ class OpenAIBackend:
             raise VLMRequestError(f"{where}: the answer has no choices")
         c = r.choices[0]
         return {"text": c.message.content or "", "model": r.model, "finish_reason": c.finish_reason}
+
+    def _cool(self, i: int, what: str, retry_after_s: float | None = None) -> None:
+        before = self.pool.failures(i)
+        delay = self.pool.failed(i, retry_after_s)
+        if before == 0 and self.pool.failures(i) == 1:  # said once per bad spell, not per request
+            where = f"the other {len(self.urls) - 1} server(s)" if len(self.urls) > 1 else "it"
+            log.warning("VLM server %s: %s; requests go to %s for %.1f s (backoff)", self.urls[i], what, where, delay, extra={"stage": "annotate", "episode": "-"})
 
     def _served_models(self, i: int) -> str:
         try:

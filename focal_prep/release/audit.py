@@ -30,7 +30,7 @@ from ..math.coverage import patch_coverage
 from ..math.pooling import geometry_target, geometry_target_from_sums, motion_target, motion_target_from_sums
 from ..math.schedule import clip_complete, clip_frames
 from ..stages.common import SCOPES, read_annotation, read_atoms, read_masks, relevance_masks
-from ..stages.pool import scope_bits
+from ..stages.pool import annotation_usable, scope_bits
 from ..teachers import make_geometry_teacher, make_motion_teacher, teacher_features
 from ..teachers.base import with_resolved_paths
 from .reader import ReleaseReader
@@ -125,6 +125,8 @@ def _audit_row(cfg, plan, src, reader, eps, teacher, branch: str, ep_i: int, t: 
     bits = scope_bits(ann, masks.entities, ep.length, ep_i)
     cached_diff, fresh_diff = 0.0, 0.0
     rel = {v: relevance_masks(ann, masks, v) for v in views}
+    if not annotation_usable(ann):  # as pool does: a flagged or rejected annotation gives no subtask or task target
+        rel = {v: {s: (np.zeros_like(m) if s != "full" else m) for s, m in r.items()} for v, r in rel.items()}
     for s in SCOPES:
         row = (atoms.frame == t)
         sel = row & select_atoms(atoms.code, bits[s][atoms.frame])

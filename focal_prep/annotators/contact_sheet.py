@@ -144,3 +144,10 @@ def request_png_bytes(image: "Image.Image") -> bytes:
     if not ok:  # pragma: no cover - OpenCV fails only on an empty image
         raise ValueError(f"cannot encode a {image.size} image as PNG")
     return buf.tobytes()
+
+
+def write_review_png(path: Path, tiles: list["Image.Image"], indices: list[int], starts: list[int], columns: int, labels: list[str] | None = None) -> Path:
+    from ..atomic import write_bytes_atomic
+
+    write_bytes_atomic(path, png_bytes(review_sheet(tiles, indices, starts, columns, labels)))
+    return path

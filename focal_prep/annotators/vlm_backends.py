@@ -260,8 +260,8 @@ class OpenAIBackend:
         before = self.pool.failures(i)
         delay = self.pool.failed(i, retry_after_s)
         if before == 0 and self.pool.failures(i) == 1:  # said once per bad spell, not per request
-            where = f"the other {len(self.urls) - 1} server(s)" if len(self.urls) > 1 else "it"
-            log.warning("VLM server %s: %s; requests go to %s for %.1f s (backoff)", self.urls[i], what, where, delay, extra={"stage": "annotate", "episode": "-"})
+            then = f"requests go to the other {len(self.urls) - 1} server(s) for {delay:.1f} s" if len(self.urls) > 1 else f"asking it again in {delay:.1f} s"
+            log.warning("VLM server %s: %s; %s (backoff)", self.urls[i], what, then, extra={"stage": "annotate", "episode": "-"})
 
     def _served_models(self, i: int) -> str:
         try:

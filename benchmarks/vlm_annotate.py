@@ -234,8 +234,26 @@ def _cli_annotate_wall(path: Path) -> tuple[float, dict]:
     return rep["wall_per_stage"]["annotate"], rep
 
 
+class _CPUAtStageEnd:
+    """The run's executor; notes this process's CPU time when the annotate stage has no units
+    left (before the executor frees the stage's models: a gc pass, not per-episode work)."""
+
+    def __init__(self, inner) -> None:
+        self._inner, self.cpu_at_end = inner, None
+
+    def stage_done(self, name: str) -> None:
+        if name == "annotate":
+            self.cpu_at_end = time.process_time()
+        self._inner.stage_done(name)
+
+    def __getattr__(self, name: str):
+        return getattr(self._inner, name)
+
+
 def _inprocess_annotate(path: Path, threaded: bool) -> tuple[float, float, object]:
-    """(annotate wall, CPU s of this process, report) of run_plan over the annotate stage."""
+    """(annotate wall, CPU s of this process during the stage, report) of run_plan over the
+    annotate stage (servers in their own processes: their CPU is not in it)."""
+    from focal_prep.annotators import make_annotator
     from focal_prep.annotators.vlm_spawn import servers_for_run
     from focal_prep.engine.executors import SerialExecutor
 
@@ -245,16 +263,14 @@ def _inprocess_annotate(path: Path, threaded: bool) -> tuple[float, float, objec
     cfg = load_run_config(path)
     plan = build_plan(cfg, stage="annotate", force=True)
     ex = ThreadedExecutor.for_config(cfg) if threaded else SerialExecutor()
-    from focal_prep.annotators import make_annotator
-
     make_annotator(cfg.stages.annotate, cfg).backend  # built once per process (imports, clients): not per-episode CPU
-    with servers_for_run(plan, ex) as run_with:
+    marked = _CPUAtStageEnd(ex)
+    with servers_for_run(plan, marked) as run_with:
         c0 = time.process_time()
         rep = run_plan(plan, run_with, progress=False)
-        cpu = time.process_time() - c0
     ex.finish()
     assert rep.ok, rep.describe()
-    return rep.wall_per_stage["annotate"], cpu, rep
+    return rep.wall_per_stage["annotate"], marked.cpu_at_end - c0, rep
 
 
 def _annotated(path: Path) -> tuple[int, int]:

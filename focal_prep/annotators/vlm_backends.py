@@ -189,8 +189,10 @@ class OpenAIBackend:
             if not Path(model_dir).is_dir():
                 raise ConfigError(f"stages.annotate.model: {model_dir} is not a local model folder (spawn serves a local folder)")
             self.sha256 = checkpoint_sha256(model_dir)
-        # the pool retries (on the next server); the client itself never does
-        self.clients = [openai.OpenAI(base_url=u, api_key=key, timeout=params.timeout_s, max_retries=0) for u in urls]
+        # the pool retries (on the next server); the client itself never does. One HTTP client
+        # (connection pool, TLS context) serves every server.
+        http = openai.DefaultHttpxClient() if hasattr(openai, "DefaultHttpxClient") else None
+        self.clients = [openai.OpenAI(base_url=u, api_key=key, timeout=params.timeout_s, max_retries=0, http_client=http) for u in urls]
         self.pool = ServerPool(len(urls))
         self._slots = threading.BoundedSemaphore(params.max_concurrency)
 

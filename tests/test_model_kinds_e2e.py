@@ -1,17 +1,18 @@
 """The model-backed kinds through `focal-prep run`, the way a user runs them (issue 23, item 2).
 
-On the synthetic demo (tests/conftest.py), with tiny random-weight models saved as local
-`from_pretrained` folders: the transformers VLM annotator (in-process backend, the tiny
-Qwen3-VL of tests/tiny_qwen3vl.py), and the mask sources grounded-sam2 and sam3 (the tiny
-models of tests/tiny_segment_models.py). One run per mask source, both with the VLM
-annotator; each command has a timeout (a hang fails the test, with every thread's stack), and
-each release must pass `focal-prep verify --config` and `focal-prep audit`.
+On the synthetic demo (tests/conftest.py's: 64 px, one episode per task; its expert moves 3x
+faster, 29 and 19 frames, because every model runs on every frame), with tiny random-weight
+models saved as local `from_pretrained` folders: the transformers VLM annotator (in-process
+backend, the tiny Qwen3-VL of tests/tiny_qwen3vl.py), and the mask sources grounded-sam2 and
+sam3 (tests/tiny_segment_models.py). One run per mask source, both with the VLM annotator,
+sharing one output root; each command has a timeout (a hang fails the test, with every
+thread's stack), and each release must pass `focal-prep verify --config` and `focal-prep audit`.
 
-Random weights answer garbage: the VLM's answers are flagged (fallback boundaries, kept in the
-release as unreviewed) or, by luck, valid; the masks are whatever the models make of noise.
-`on_bad_episode: exclude` lets a garbage result be refused where the pipeline refuses it, but
-at least one episode must reach the release. What is asserted is what garbage cannot fake:
-records, provenance (the model folders' hashes), shapes.
+Random weights answer garbage: the VLM's answers are flagged (fallback boundaries) unless valid
+by luck; a review file accepts them, so that subtask targets are pooled over the models' masks
+and the audit checks them. `on_bad_episode: exclude` lets a garbage result be refused where the
+pipeline refuses it, but at least one episode must reach the release. What is asserted is what
+garbage cannot fake: records, provenance (the model folders' hashes), shapes.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ import pytest
 
 pytest.importorskip("transformers", reason="needs the vlm and segment extras")
 
-from .conftest import copy_demo  # noqa: E402
+from .conftest import SIZE, copy_demo  # noqa: E402
 
 RUN_TIMEOUT_S = 900  # generous for a loaded 2-core machine; a hang still fails
 
@@ -87,7 +88,14 @@ MASKS = {
 
 
 @pytest.fixture(scope="session")
-def releases(demo_src, tiny_models, tmp_path_factory) -> dict[str, tuple[Path, Path, str]]:
+def fast_demo_src(tmp_path_factory) -> Path:
+    from focal_prep.demo import synthetic
+
+    return synthetic.make_synthetic_demo(tmp_path_factory.mktemp("fast_demo") / "demo", episodes_per_task=1, size=SIZE, seed=3, speed_factor=3.0)
+
+
+@pytest.fixture(scope="session")
+def releases(fast_demo_src, tiny_models, tmp_path_factory) -> dict[str, tuple[Path, Path, str]]:
     """mask source -> (run config, release folder, run output) of a whole `focal-prep run`.
     Both configs share one output root (as a user comparing mask sources would): the second
     run takes ingest and the VLM's annotations from the cache and recomputes from masks on."""
@@ -103,7 +111,7 @@ def releases(demo_src, tiny_models, tmp_path_factory) -> dict[str, tuple[Path, P
             over = {"on_bad_episode": "exclude", "views.geometry": ["image"], "stages.annotate": _vlm(tiny_models), "stages.masks": masks(tiny_models),
                     "stages.geometry.audit.rows": [[0, 5]], "stages.motion.audit.rows": [[0, 5]], "stages.release.name": f"e2e-{name}"}
             if first is None:
-                first = cfg = copy_demo(demo_src, tmp_path_factory.mktemp("e2e") / "demo", **over)
+                first = cfg = copy_demo(fast_demo_src, tmp_path_factory.mktemp("e2e") / "demo", **over)
                 # a reviewer accepts every episode's boundaries, so that the subtask and task
                 # targets (pooled over the model masks) exist and the audit checks them
                 (cfg.parent / "review.json").write_text(json.dumps({"format": "focal-prep/review@1", "episodes": {

@@ -114,11 +114,12 @@ def _moves(a: np.ndarray, b: np.ndarray, speed: float) -> list[np.ndarray]:
     return [a + (b - a) * (i / n) for i in range(1, n + 1)]
 
 
-def _script(task: str, rng: np.random.Generator) -> tuple[list[Scene], list[int]]:
+def _script(task: str, rng: np.random.Generator, speed_factor: float = 1.0) -> tuple[list[Scene], list[int]]:
     """Roll out the scripted expert. Returns the frames and the ground-truth subtask starts
-    (a subtask starts on the frame after the previous one's gripper event completes)."""
+    (a subtask starts on the frame after the previous one's gripper event completes).
+    ``speed_factor`` > 1 moves faster: the same subtasks in fewer frames."""
     jitter = lambda: rng.uniform(-0.04, 0.04, 2)  # noqa: E731
-    speed = rng.uniform(0.035, 0.05)
+    speed = rng.uniform(0.035, 0.05) * speed_factor
     start = np.array([0.5, 0.12]) + jitter()
     if task.startswith("put the bowl"):
         objs = {"bowl": np.array([0.25, 0.35]) + jitter(), "plate": np.array([0.72, 0.38]) + jitter(), "drawer": np.array([0.5, 0.72]) + jitter() * 0.5}
@@ -185,20 +186,21 @@ def state_actions(frames: list[Scene]) -> tuple[np.ndarray, np.ndarray]:
     return st, act
 
 
-def generate(episodes_per_task: int, seed: int) -> list[tuple[str, list[Scene], list[int]]]:
+def generate(episodes_per_task: int, seed: int, speed_factor: float = 1.0) -> list[tuple[str, list[Scene], list[int]]]:
     out = []
     rng = np.random.default_rng(seed)
     for _ in range(episodes_per_task):
         for task in TASKS:
-            frames, starts = _script(task, rng)
+            frames, starts = _script(task, rng, speed_factor)
             out.append((task, frames, starts))
     return out
 
 
-def make_synthetic_demo(out: Path, episodes_per_task: int = 2, size: int = 128, seed: int = 0, write_config: bool = True) -> Path:
+def make_synthetic_demo(out: Path, episodes_per_task: int = 2, size: int = 128, seed: int = 0, write_config: bool = True, speed_factor: float = 1.0) -> Path:
     """Write dataset/, sidecar/, ground_truth.json (and, with ``write_config``, tasks.yaml and
     run.yaml) under ``out``. The shipped instance (demo/synthetic) is written without the
-    configs: its run config and task manifest live in manifests/demo/."""
+    configs: its run config and task manifest live in manifests/demo/. ``speed_factor`` 3
+    gives episodes of about a third of the frames (tests that run models on every frame)."""
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -215,7 +217,7 @@ def make_synthetic_demo(out: Path, episodes_per_task: int = 2, size: int = 128, 
     ds = LeRobotDataset.create("focal-prep/synthetic-demo", fps=FPS, features=features, root=out / "dataset", use_videos=True)
     gt: dict[str, list] = {}
     meta_eps = {}
-    for ep, (task, frames, starts) in enumerate(generate(episodes_per_task, seed)):
+    for ep, (task, frames, starts) in enumerate(generate(episodes_per_task, seed, speed_factor)):
         r = render_episode(frames, size)
         st, act = state_actions(frames)
         for t in range(len(frames)):
@@ -231,7 +233,8 @@ def make_synthetic_demo(out: Path, episodes_per_task: int = 2, size: int = 128, 
         "entities": ENTITIES,
         "views": {v: {"height": size, "width": size, "orientation": "flipud"} for v in ("image", "wrist_image")},
         "episodes": meta_eps,
-        "generator": {"name": "focal_prep.demo.synthetic", "seed": seed, "episodes_per_task": episodes_per_task, "size": size},
+        "generator": {"name": "focal_prep.demo.synthetic", "seed": seed, "episodes_per_task": episodes_per_task, "size": size,
+                      **({"speed_factor": speed_factor} if speed_factor != 1.0 else {})},
     })
     write_json_atomic(out / "ground_truth.json", {"format": "focal-prep/manual-annotations@1", "episodes": gt})
     if write_config:

@@ -134,6 +134,37 @@ class GripperEventsAnnotatorParams(AnnotateCommon, GripperEventsParams):
     annotator: Literal["gripper-events"] = "gripper-events"
 
 
+# --- sim-events annotator (issue 26): simulator contacts and joints -> subtask boundaries
+class SimEventsAnnotatorParams(AnnotateCommon):
+    """focal_prep/annotators/sim_events.py; the rules are in docs/annotations.md. The raw-state
+    fields left unset are taken from ``stages.masks`` when that is a ``replay`` source."""
+
+    annotator: Literal["sim-events"] = "sim-events"
+    format: Literal["robomimic-hdf5", "robocasa-extras"] | None = Field(None, description="Layout of the recorded states (docs/replay.md); default: stages.masks.format.")
+    path: Path | None = Field(None, description="The HDF5 file or the folder holding extras/; default: stages.masks.path.")
+    entities: dict[str, list[str]] | None = Field(None, description="Entity -> body-name prefixes (with their subtrees); default: stages.masks.entities.")
+    asset_paths: list[str] | None = Field(None, description="Folders searched for meshes the XML names; default: stages.masks.asset_paths.")
+    episode_map: Literal["index", "actions"] | None = Field(None, description="index: episode i is the i-th raw demo (checked against the raw actions when both have them); actions: matched by actions. Default: stages.masks.episode_map, else index.")
+    actions_key: str = Field("actions", description="The dataset's action column compared with the raw actions.")
+    match_threshold: float = Field(1e-4, ge=0, description="Mean |action difference| under which a raw demo is the episode's.")
+    offset: int = Field(0, description="Dataset frame t shows recorded state t + offset.")
+    fingers: list[list[str]] = Field(
+        default_factory=lambda: [["leftfinger", "finger_joint1_tip"], ["rightfinger", "finger_joint2_tip"]], min_length=2, max_length=2,
+        description="Per finger, substrings of its body names (robosuite and LIBERO Panda grippers by default).")
+    gripper: list[str] = Field(default_factory=lambda: ["gripper"], min_length=1, description="Substrings of the gripper's body names (touching it does not support an object).")
+    lift_height_m: float = Field(0.002, ge=0, description="grasp(x) of a movable x: x has risen this far above where it was when both fingers first touched it.")
+    min_frames: int = Field(2, ge=1, description="A contact or relation must hold (or stop) this many frames to count: shorter flickers are ignored.")
+    open_fraction: float = Field(0.6, gt=0, le=1, description="An articulation is open past this fraction of its joint range away from its model (closed) position.")
+    close_fraction: float = Field(0.05, ge=0, lt=1, description="... and closed within this fraction of it.")
+    approach_tolerance_m: float = Field(5e-4, ge=0, description="approach(x): how much the gripper-to-x distance may grow in a frame and still count as approaching.")
+
+    @model_validator(mode="after")
+    def _fractions(self) -> "SimEventsAnnotatorParams":
+        if self.close_fraction >= self.open_fraction:
+            raise ValueError(f"close_fraction {self.close_fraction} must be below open_fraction {self.open_fraction}")
+        return self
+
+
 # --- vlm annotator (issue 13) ------------------------------------------------------------
 class VLMSamplingParams(Strict):
     """Decoding parameters: part of the model identity and of every cache key."""
@@ -244,10 +275,25 @@ class VLMAnnotatorParams(AnnotateCommon):
 
 VLM_BACKEND_MODULES = {"openai": ("openai",), "transformers": ("transformers",)}
 
+def _on_gpu(p: Any) -> float:
+    """A model-backed backend's default GPU request: one, unless its `device` is cpu."""
+    return 0 if getattr(p, "device", "auto") == "cpu" else 1
+
+
+def _vlm_resources(p: "VLMAnnotatorParams") -> dict[str, Any]:
+    if p.backend == "transformers":  # the model runs in the worker
+        return {"gpus": _on_gpu(p), "memory_gb": 16}
+    return {"gpus": 0, "memory_gb": 1}  # a client of a model server: I/O-bound (unit_concurrency)
+
+
 ANNOTATORS = Registry("annotator", "annotator", {
     "manual": Backend(ManualAnnotatorParams, "focal_prep.annotators.manual:ManualAnnotator"),
     "gripper-events": Backend(GripperEventsAnnotatorParams, "focal_prep.annotators.gripper_events:GripperEventsAnnotator"),
-    "vlm": Backend(VLMAnnotatorParams, "focal_prep.annotators.vlm:VLMAnnotator", extra="vlm", needs=lambda p: VLM_BACKEND_MODULES[p.backend]),
+    "vlm": Backend(VLMAnnotatorParams, "focal_prep.annotators.vlm:VLMAnnotator", extra="vlm", needs=lambda p: VLM_BACKEND_MODULES[p.backend],
+                   libraries=lambda p: ("pillow", "cv2") + (("transformers", "torch") if p.backend == "transformers" else ()),
+                   resources=_vlm_resources, decodes=True),
+    "sim-events": Backend(SimEventsAnnotatorParams, "focal_prep.annotators.sim_events:SimEventsAnnotator", extra="replay", needs=("mujoco", "h5py"),
+                          libraries=("mujoco", "h5py")),
 }, default="manual", legacy_blocks={"manual": "manual", "gripper_events": "gripper-events", "vlm": "vlm"})
 AnnotateParams = ANNOTATORS.field_type()
 
@@ -329,9 +375,12 @@ class Sam3Params(MasksCommon):
 MASK_SOURCES = Registry("mask source", "source", {
     "none": Backend(NoMaskParams, "focal_prep.masks.none:NoMaskSource"),
     "sim": Backend(SimMaskParams, "focal_prep.masks.sim:SimSidecarSource"),
-    "replay": Backend(ReplayMaskParams, "focal_prep.masks.replay:ReplaySource", extra="replay", needs=("mujoco", "h5py")),
-    "grounded-sam2": Backend(GroundedSam2Params, "focal_prep.masks.grounded_sam2:GroundedSam2Source", extra="segment", needs=("transformers", "scipy")),
-    "sam3": Backend(Sam3Params, "focal_prep.masks.sam3:Sam3Source", extra="segment", needs=("transformers",)),
+    "replay": Backend(ReplayMaskParams, "focal_prep.masks.replay:ReplaySource", extra="replay", needs=("mujoco", "h5py"),
+                      libraries=("mujoco", "h5py"), resources={"memory_gb": 4}, decodes=True),  # decodes: the alignment check
+    "grounded-sam2": Backend(GroundedSam2Params, "focal_prep.masks.grounded_sam2:GroundedSam2Source", extra="segment", needs=("transformers", "scipy"),
+                             libraries=("transformers", "torch", "scipy"), resources=lambda p: {"gpus": _on_gpu(p), "memory_gb": 8}, decodes=True),
+    "sam3": Backend(Sam3Params, "focal_prep.masks.sam3:Sam3Source", extra="segment", needs=("transformers",),
+                    libraries=("transformers", "torch", "scipy"), resources=lambda p: {"gpus": _on_gpu(p), "memory_gb": 8}, decodes=True),
 }, default="sim", legacy_blocks={"sim": "sim", "replay": "replay", "grounded_sam2": "grounded-sam2", "sam3": "sam3"})
 MasksParams = MASK_SOURCES.field_type()
 
@@ -352,6 +401,9 @@ class GeometryTeacherCommon(ComponentParams):
     kind: str = Field(description="the backend (one of its registry's names)")
     mode: Literal["crop", "pad"] = "crop"
     batch_frames: int = Field(8, ge=1)
+    prepare_workers: int = Field(2, ge=0, description=(
+        "Threads decoding the views and preparing batches ahead of the model (0: in the unit's thread). How, not what: "
+        "in no fingerprint (the same bytes with any number)."))
 
 
 class PatchStatsTeacherParams(GeometryTeacherCommon):
@@ -368,14 +420,19 @@ class VGGTTeacherParams(GeometryTeacherCommon):
     checkpoint: Path = Field(description="Local VGGT weights (model.pt or a from_pretrained folder of facebook/VGGT-1B).")
     dtype: Literal["auto", "bf16", "fp16", "fp32"] = Field("auto", description="Autocast precision; auto: bf16 (fp16 below compute capability 8), fp32 on CPU.")
     device: Literal["auto", "cpu", "cuda"] = "auto"
+    resize: Literal["pil", "torch"] = Field("pil", description=(
+        "Where VGGT's bicubic resize runs. pil: PIL on the prepare threads (VGGT's own code); torch: PIL's filter in "
+        "fixed point on the model's device (the GPU), uint8 frames copied to it; equal to PIL by test. In the identity."))
 
 
 VGGT_HINT = ("`vggt` itself is on no package index: install it from its git source, "
              "`pip install git+https://github.com/facebookresearch/vggt` (or `pip install -e <your vggt checkout>`); see README 'Real teachers'")
 
 GEOMETRY_TEACHERS = Registry("geometry teacher", "kind", {
-    "patch-stats-reference": Backend(PatchStatsTeacherParams, "focal_prep.teachers.reference:PatchStatsGeometryTeacher"),
-    "vggt": Backend(VGGTTeacherParams, "focal_prep.teachers.vggt:VGGTGeometryTeacher", extra="vggt", needs=("vggt", "einops", "safetensors"), hint=VGGT_HINT),
+    "patch-stats-reference": Backend(PatchStatsTeacherParams, "focal_prep.teachers.reference:PatchStatsGeometryTeacher",
+                                     libraries=("pillow", "cv2")),
+    "vggt": Backend(VGGTTeacherParams, "focal_prep.teachers.vggt:VGGTGeometryTeacher", extra="vggt", needs=("vggt", "einops", "safetensors"), hint=VGGT_HINT,
+                    libraries=("torch", "pillow", "cv2"), resources=lambda p: {"gpus": _on_gpu(p), "cpus": 2, "memory_gb": 8}),
 }, default="patch-stats-reference")
 GeometryTeacherParams = GEOMETRY_TEACHERS.field_type()
 
@@ -390,6 +447,7 @@ class MotionTeacherCommon(ComponentParams):
     runs_on: ClassVar[str] = "gpu"
 
     kind: str = Field(description="the backend (one of its registry's names)")
+    prepare_workers: int = Field(2, ge=0, description="Threads preparing clips ahead of the model (0: in the unit's thread); in no fingerprint.")
 
 
 class DISFlowTeacherParams(MotionTeacherCommon):
@@ -409,11 +467,17 @@ class Track4WorldTeacherParams(MotionTeacherCommon):
     da3_snapshot: Path = Field(description="Local snapshot folder of depth-anything/DA3-GIANT-1.1.")
     dtype: Literal["auto", "fp16", "fp32"] = Field("auto", description="auto: fp16 autocast on CUDA (as upstream), fp32 on CPU.")
     device: Literal["auto", "cpu", "cuda"] = "auto"
+    convnext_weights: Path | None = Field(None, description=(
+        "Local torchvision convnext_tiny weights (convnext_tiny-983f1562.pth) for the context encoder, used only when the "
+        "checkpoint lacks ctx_encoder.* (upstream downloads them; we never do). Not in the identity: the context encoder "
+        "does not feed flow_aggregator3d, whose output is the target."))
 
 
 MOTION_TEACHERS = Registry("motion teacher", "kind", {
-    "dis-flow-reference": Backend(DISFlowTeacherParams, "focal_prep.teachers.reference:DISFlowMotionTeacher"),
-    "track4world": Backend(Track4WorldTeacherParams, "focal_prep.teachers.track4world:Track4WorldMotionTeacher"),
+    "dis-flow-reference": Backend(DISFlowTeacherParams, "focal_prep.teachers.reference:DISFlowMotionTeacher",
+                                  libraries=("cv2", "pillow"), resources={"cpus": 2}),
+    "track4world": Backend(Track4WorldTeacherParams, "focal_prep.teachers.track4world:Track4WorldMotionTeacher",
+                           libraries=("torch", "cv2"), resources=lambda p: {"gpus": _on_gpu(p), "cpus": 2, "memory_gb": 16}),
 }, default="dis-flow-reference")
 MotionTeacherParams = MOTION_TEACHERS.field_type()
 
@@ -469,7 +533,8 @@ class ExecutorConfig(Strict):
         description="ray: 'auto' (the cluster this machine joined with `ray start`), 'ray://host:port' (Ray Client), 'host:port' (GCS), 'local' (start a one-machine Ray)",
     )
     pool_size: int | None = Field(None, ge=1, description="ray: actors per model-backed stage (default: as many as the cluster's resources hold)")
-    max_retries: int = Field(2, ge=0, description="ray: extra attempts for a unit whose worker died or that raised an unexpected error")
+    max_retries: int = Field(2, ge=0, description="extra attempts for a unit that failed for a transient reason (out of memory, a model server that did not answer, a dead worker), with exponential backoff")
+    lease_ttl_s: float = Field(300.0, gt=0, description="how long another host waits before it takes over this run's claims once its heartbeat stops (a crashed head node)")
 
 
 class RunConfig(FileConfig):
@@ -488,6 +553,13 @@ class RunConfig(FileConfig):
     cost: CostParams = Field(CostParams(), exclude=True, description="focal-prep plan's per-unit times (not provenance)")
     executor: ExecutorConfig = Field(ExecutorConfig(), exclude=True)  # how, not what: kept out of resolved() and fingerprints
 
+    @model_validator(mode="after")
+    def _clip_within_horizon(self) -> "RunConfig":
+        if self.clip_frames > self.horizon:
+            raise ValueError(f"clip_frames ({self.clip_frames}) is more than horizon ({self.horizon}): the clip's frames t + round(k*H/K) "
+                             f"would repeat frames; use clip_frames <= horizon")
+        return self
+
     def resolved(self) -> dict[str, Any]:
         """The fully resolved configuration as plain JSON (what a release records)."""
         return self.model_dump(mode="json", exclude={"source_path"})
@@ -496,9 +568,39 @@ class RunConfig(FileConfig):
 # ----------------------------------------------------------------------------- task manifest
 
 
+# `starts_when` events of the sim-events annotator (focal_prep/annotators/sim_events.py, docs/annotations.md)
+EVENT_ARITY = {"grasp": 1, "release": 1, "approach": 1, "open": 1, "close": 1, "on": 2, "in": 2}
+_EVENT_RE = re.compile(r"^\s*([a-z]+)\s*\(\s*([^()]*?)\s*\)\s*$")
+
+
+def parse_event(text: str) -> tuple[str, tuple[str, ...]]:
+    """``"on(red_cube, green_cube)"`` -> ``("on", ("red_cube", "green_cube"))``; a ValueError
+    says what is wrong (unknown kind, wrong number of arguments)."""
+    m = _EVENT_RE.match(text)
+    if not m:
+        raise ValueError(f"{text!r} is not an event like grasp(red_cube) or on(red_cube, green_cube)")
+    kind, args = m.group(1), tuple(a.strip() for a in m.group(2).split(",")) if m.group(2).strip() else ()
+    if kind not in EVENT_ARITY:
+        raise ValueError(f"{text!r}: unknown event {kind!r} (one of: {', '.join(sorted(EVENT_ARITY))})")
+    if len(args) != EVENT_ARITY[kind] or not all(args):
+        raise ValueError(f"{text!r}: {kind} takes {EVENT_ARITY[kind]} entit{'y' if EVENT_ARITY[kind] == 1 else 'ies'}")
+    return kind, args
+
+
 class SubtaskSpec(Strict):
     description: str = Field(min_length=1, description="Manual description; the language-loss target, verbatim.")
     entities: list[str] = Field(min_length=1)
+    # left out of dumps when unset, so manifests (and their hashes in fingerprints) without it stay as they were
+    starts_when: str | None = Field(None, exclude_if=lambda v: v is None, description=(
+        "sim-events: the simulator event that starts this subtask, e.g. grasp(red_cube), release(x), approach(x), "
+        "on(a, b), in(a, b), open(x), close(x)"))
+
+    @field_validator("starts_when")
+    @classmethod
+    def _event(cls, v: str | None) -> str | None:
+        if v is not None:
+            parse_event(v)
+        return v
 
 
 class TaskSpec(Strict):
@@ -526,6 +628,12 @@ class TaskSpec(Strict):
             unknown = [e for e in st.entities if e not in known]
             if unknown:
                 raise ValueError(f"subtasks[{i}] names entities {unknown} that the task does not list {sorted(known)}")
+            if st.starts_when is not None:
+                if i == 0:
+                    raise ValueError("subtasks[0].starts_when: the first subtask starts at frame 0; an event can start only a later one")
+                unknown = [e for e in parse_event(st.starts_when)[1] if e not in known]
+                if unknown:
+                    raise ValueError(f"subtasks[{i}].starts_when names entities {unknown} that the task does not list {sorted(known)}")
         stray = sorted(set(self.phrases) - known)
         if stray:
             raise ValueError(f"phrases name entities {stray} that the task does not list {sorted(known)}")

@@ -23,7 +23,8 @@ import numpy as np
 from .config import RunConfig, load_run_config
 from .errors import ConfigError, FocalPrepError
 from .math.coverage import GridMap, patch_coverage
-from .stages.common import SCOPES, read_annotation, read_masks, relevance_masks
+from .stages.annotation_files import read_annotation, relevance_masks
+from .stages.common import SCOPES, read_masks
 from .teachers import geometry_grid_map, motion_grid_map
 
 RELEVANCE_CLASS = 255
@@ -38,12 +39,11 @@ def _unit_dirs(cfg: RunConfig, episode: int) -> dict[str, Path]:
     out = {}
     for stage in plan.selected:
         u = plan.units[stage][0]
-        d = plan.store.unit_dir(stage, u.unit, u.fingerprint)  # type: ignore[union-attr]
-        if u.status != "cached":
+        if u.status != "cached":  # (a unit pending on its upstream has no fingerprint, so no folder, yet)
             if stage in ("ingest", "annotate", "masks"):
                 raise FocalPrepError(f"episode {episode}: stage {stage} has not run for the current config ({u.reason}); run `focal-prep run {cfg.source_path} --until masks` first")
             continue
-        out[stage] = d
+        out[stage] = plan.store.unit_dir(stage, u.unit, u.fingerprint)  # type: ignore[union-attr]
     return out
 
 

@@ -61,7 +61,7 @@ def test_field_errors_point_at_the_flat_key_not_the_union_tag(tmp_path):
     msg = config_error(write(tmp_path, {"geometry": {"teacher": {"kind": "vggt", "checkpoint": "m.pt", "seed": 1}}}))
     assert msg.endswith("stages.geometry.teacher.seed: unknown key for geometry teacher 'vggt' (a field of 'patch-stats-reference')")
     msg = config_error(write(tmp_path, {"annotate": {"annotator": "gripper-events", "path": "gt.json"}}))
-    assert msg.endswith("stages.annotate.path: unknown key for annotator 'gripper-events' (a field of 'manual')")
+    assert msg.endswith("stages.annotate.path: unknown key for annotator 'gripper-events' (a field of 'manual', 'sim-events')")
     msg = config_error(write(tmp_path, {"motion": {"teacher": {"kind": "track4world", "repo": "r"}}}))
     assert "(2 errors)" in msg and "stages.motion.teacher.checkpoint: Field required" in msg and "stages.motion.teacher.da3_snapshot: Field required" in msg
 
@@ -133,8 +133,8 @@ def test_every_shipped_config_is_in_the_flat_form():
 def test_each_backend_config_holds_only_its_own_fields():
     from focal_prep.config import SimMaskParams, VGGTTeacherParams
 
-    assert set(SimMaskParams.model_fields) == {"source", "near_full_fraction", "sidecar"}
-    assert set(VGGTTeacherParams.model_fields) == {"kind", "mode", "batch_frames", "checkpoint", "dtype", "device"}
+    assert set(SimMaskParams.model_fields) == {"source", "near_full_fraction", "sidecar", "resources"}
+    assert set(VGGTTeacherParams.model_fields) == {"kind", "mode", "batch_frames", "prepare_workers", "checkpoint", "dtype", "device", "resize", "resources"}
     assert SimMaskParams(sidecar=Path("s")).own_params() == {"sidecar": "s"}
     for registry in COMPONENTS:
         for name, b in registry.backends.items():

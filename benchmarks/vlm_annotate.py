@@ -5,12 +5,11 @@ All servers run on 127.0.0.1.
 its own process, started by the annotator's own `spawn:`):
   a. The annotate stage's own wall time (reports/last_run.json `wall_per_stage.annotate`) of the
      real CLI, `focal-prep run CONFIG --stage annotate --force`, with max_concurrency 1 (serial)
-     and 16 (pooled). The pooled figure needs the engine to honour
-     `VLMAnnotatorParams.unit_concurrency()`; until it does, both run one unit at a time.
-  b. The same stage in this process through `run_plan` with an executor that runs
-     unit_concurrency() units at once in threads (tests/threaded_executor.py: what the engine
-     does), vs the serial executor; CPU ms per episode of this process (the servers' CPU is
-     not in it).
+     and 16 (pooled: the engine runs `VLMAnnotatorParams.unit_concurrency()` units at once).
+  b. The same stage in this process through `run_plan` with the serial executor (one unit at a
+     time) vs tests/threaded_executor.py (unit_concurrency() units at once in threads, on the
+     public Executor protocol only); CPU ms per episode of this process until the stage's last
+     unit (the servers' CPU is not in it).
   c. One server answers 503 to its first 8 requests: no episode is lost (pooled, 4 servers).
   d. CPU per episode of what the issue named, before vs after, on the same episodes: decoding
      every frame vs only the sampled ones, Pillow PNG level 6 vs the request encoder, a
@@ -346,7 +345,8 @@ def throughput(tmp: Path, demo_dir: Path | None, episodes: int = 40, servers: in
     n_eps = len(plan.episodes)
     rep = run_plan(plan, progress=False)
     assert rep.ok, rep.describe()
-    print(f"\nthroughput: {n_eps} episodes, {servers} scripted servers (own processes, {latency:g} s latency per request), views {views}")
+    print(f"\nthroughput: {n_eps} episodes, {servers} scripted servers (own processes, {latency:g} s latency per request), views {views}; "
+          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
 
     def set_concurrency(c: int) -> None:
         raw = yaml.safe_load(path.read_text())
@@ -363,7 +363,7 @@ def throughput(tmp: Path, demo_dir: Path | None, episodes: int = 40, servers: in
         print(f"  a. CLI `focal-prep run --stage annotate`: wall_per_stage.annotate serial (max_concurrency 1) {w_serial:.1f} s, "
               f"pooled (max_concurrency {pooled}) {w_pooled:.1f} s: {w_serial / w_pooled:.1f}x; {n} episodes annotated, {ok} valid")
         if w_serial / w_pooled < 2:
-            print("     (the engine runs one annotate unit at a time per worker here: it does not honour unit_concurrency() yet)")
+            print("     (the engine ran one annotate unit at a time per worker: it does not honour unit_concurrency())")
 
     # b. in process, units side by side in threads (the engine's unit_concurrency)
     set_concurrency(1)
@@ -399,7 +399,8 @@ def throughput(tmp: Path, demo_dir: Path | None, episodes: int = 40, servers: in
           f"annotate {w503:.1f} s; requests per server {[x['requests'] for x in st]}, 503s {[x['failed'] for x in st]}, "
           f"most at once per server {[x['peak'] for x in st]}")
     _cpu_breakdown(demo, views)
-    print(f"\n  rerun after the engine honours unit_concurrency(): PYTHONPATH=. python benchmarks/vlm_annotate.py throughput --demo {demo}")
+    print(f"  load average of this machine at the end: {os.getloadavg()[0]:.1f} (on {os.cpu_count()} cores; CPU-bound parts slow down with it)")
+    print(f"\n  rerun: PYTHONPATH=. python benchmarks/vlm_annotate.py throughput --demo {demo}")
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -140,7 +140,8 @@ def request_png_bytes(image: "Image.Image") -> bytes:
     opts = [cv2.IMWRITE_PNG_COMPRESSION, 1]
     if hasattr(cv2, "IMWRITE_PNG_FILTER"):  # OpenCV >= 4.10
         opts += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP]
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(np.asarray(image.convert("RGB"))[:, :, ::-1]), opts)
+    rgb = np.asarray(image if image.mode == "RGB" else image.convert("RGB"))
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[:, :, ::-1]), opts)
     if not ok:  # pragma: no cover - OpenCV fails only on an empty image
         raise ValueError(f"cannot encode a {image.size} image as PNG")
     return buf.tobytes()

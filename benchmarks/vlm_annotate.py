@@ -6,10 +6,8 @@ its own process, started by the annotator's own `spawn:`):
   a. The annotate stage's own wall time (reports/last_run.json `wall_per_stage.annotate`) of the
      real CLI, `focal-prep run CONFIG --stage annotate --force`, with max_concurrency 1 (serial)
      and 16 (pooled: the engine runs `VLMAnnotatorParams.unit_concurrency()` units at once).
-  b. The same stage in this process through `run_plan` with the serial executor (one unit at a
-     time) vs tests/threaded_executor.py (unit_concurrency() units at once in threads, on the
-     public Executor protocol only); CPU ms per episode of this process until the stage's last
-     unit (the servers' CPU is not in it).
+  b. The same in this process through `run_plan`, to count CPU ms per episode of this process
+     until the stage's last unit (the servers' CPU is not in it).
   c. One server answers 503 to its first 8 requests: no episode is lost (pooled, 4 servers).
   d. CPU per episode of what the issue named, before vs after, on the same episodes: decoding
      every frame vs only the sampled ones, Pillow PNG level 6 vs the request encoder, a
@@ -249,19 +247,18 @@ class _CPUAtStageEnd:
         return getattr(self._inner, name)
 
 
-def _inprocess_annotate(path: Path, threaded: bool) -> tuple[float, float, object]:
+def _inprocess_annotate(path: Path) -> tuple[float, float, object]:
     """(annotate wall, CPU s of this process during the stage, report) of run_plan over the
-    annotate stage (servers in their own processes: their CPU is not in it)."""
+    annotate stage with the engine's serial executor (which runs unit_concurrency() units at
+    once on threads); the servers run in their own processes: their CPU is not in it."""
     from focal_prep.annotators import make_annotator
     from focal_prep.annotators.vlm_spawn import servers_for_run
     from focal_prep.engine.executors import SerialExecutor
 
-    from tests.threaded_executor import ThreadedExecutor
-
     _fresh_annotate(path)
     cfg = load_run_config(path)
     plan = build_plan(cfg, stage="annotate", force=True)
-    ex = ThreadedExecutor.for_config(cfg) if threaded else SerialExecutor()
+    ex = SerialExecutor()
     make_annotator(cfg.stages.annotate, cfg).backend  # built once per process (imports, clients): not per-episode CPU
     marked = _CPUAtStageEnd(ex)
     with servers_for_run(plan, marked) as run_with:
@@ -365,13 +362,13 @@ def throughput(tmp: Path, demo_dir: Path | None, episodes: int = 40, servers: in
         if w_serial / w_pooled < 2:
             print("     (the engine ran one annotate unit at a time per worker: it does not honour unit_concurrency())")
 
-    # b. in process, units side by side in threads (the engine's unit_concurrency)
+    # b. in process, to count this process's CPU
     set_concurrency(1)
-    ws, cs, _ = _inprocess_annotate(path, threaded=False)
+    ws, cs, _ = _inprocess_annotate(path)
     set_concurrency(pooled)
-    wp, cp, _ = _inprocess_annotate(path, threaded=True)
+    wp, cp, _ = _inprocess_annotate(path)
     n, ok = _annotated(path)
-    print(f"  b. run_plan in this process: serial executor {ws:.1f} s, {pooled} units at once in threads {wp:.1f} s: {ws / wp:.1f}x "
+    print(f"  b. run_plan in this process: one unit at a time {ws:.1f} s, {pooled} at once (threads) {wp:.1f} s: {ws / wp:.1f}x "
           f"(goal >= 10x); CPU of this process per episode: serial {1000 * cs / n_eps:.0f} ms, pooled {1000 * cp / n_eps:.0f} ms; "
           f"{n} annotated, {ok} valid")
 
@@ -391,7 +388,7 @@ def throughput(tmp: Path, demo_dir: Path | None, episodes: int = 40, servers: in
         p503 = tmp / "throughput" / "run-503.yaml"
         p503.write_text(yaml.safe_dump(raw))
         rep = run_plan(build_plan(load_run_config(p503), until="ingest"), progress=False)
-        w503, _, rep = _inprocess_annotate(p503, threaded=True)
+        w503, _, rep = _inprocess_annotate(p503)
         st = [stats(u) for u in urls]
     n, ok = _annotated(p503)
     failed = sum(1 for r in rep.results if r.status != "ok")

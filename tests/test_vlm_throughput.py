@@ -90,13 +90,11 @@ def test_failing_servers_move_the_request_on(demo, tmp_path):
 
 
 def test_units_side_by_side_over_several_servers_same_bytes(tmp_path):
-    """The annotate stage with 4 units at once in threads (what the engine does with
-    unit_concurrency()) over 4 servers, one answering 503 to its first 3 requests, writes the
-    same annotation bytes as one unit at a time against one server: no episode lost, none mixed up."""
+    """The annotate stage with 4 units at once (the engine's threads for unit_concurrency())
+    over 4 servers, one answering 503 to its first 3 requests, writes the same annotation
+    bytes as one unit at a time against one server: no episode lost, none mixed up."""
     from focal_prep.engine import build_plan, run_plan
-    from focal_prep.engine.executors import SerialExecutor
 
-    from .threaded_executor import ThreadedExecutor
     from .vlm_servers import valid_answer
 
     both = threading.Event()  # requests wait (up to 20 s) until 2 are in flight at once: proves overlap
@@ -120,18 +118,19 @@ def test_units_side_by_side_over_several_servers_same_bytes(tmp_path):
     vlm = {"model": "scripted", "views": ["image", "wrist_image"], "tile_size": 48, "max_retries": 3, "timeout_s": 30}
     with ScriptedServer(lambda b, n: {"text": valid_answer(b)}) as one:
         serial = write_config(tmp_path / "serial", {**vlm, "base_url": one.url, "max_concurrency": 1})
-        rep = run_plan(build_plan(load_run_config(serial), until="annotate"), SerialExecutor(), progress=False)
+        plan = build_plan(load_run_config(serial), until="annotate")
+        assert plan.spec("annotate").resources.concurrency == 1
+        rep = run_plan(plan, progress=False)
         assert rep.ok, rep.describe()
+        assert one.peak == 1
     servers = [ScriptedServer(script(3 if i == 0 else 0)) for i in range(4)]
     for srv in servers:
         srv.__enter__()
     try:
         pooled = write_config(tmp_path / "pooled", {**vlm, "base_url": [s.url for s in servers], "max_concurrency": 4})
-        cfg = load_run_config(pooled)
-        ex = ThreadedExecutor.for_config(cfg)
-        assert ex.threads == {"annotate": 4}
-        rep = run_plan(build_plan(cfg, until="annotate"), ex, progress=False)
-        ex.finish()
+        plan = build_plan(load_run_config(pooled), until="annotate")
+        assert plan.spec("annotate").resources.concurrency == 4  # unit_concurrency() reached the engine
+        rep = run_plan(plan, progress=False)
     finally:
         for srv in servers:
             srv.__exit__(None, None, None)

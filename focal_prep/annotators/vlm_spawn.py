@@ -102,14 +102,20 @@ def port_in_use(port: int) -> bool:
     return False
 
 
-def _die_with_parent() -> None:
-    """In the child before exec: SIGTERM when the thread that started us dies (Linux)."""
+def _pdeathsig_setter() -> Callable[[], None] | None:
+    """A ``preexec_fn`` that asks the kernel for SIGTERM when the starting thread dies (Linux
+    PR_SET_PDEATHSIG), or None where there is no such call. libc is looked up here, in the
+    parent: between fork and exec the child only calls the resolved function."""
+    if not sys.platform.startswith("linux"):
+        return None
     try:
         import ctypes
 
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except Exception:
-        pass
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+    prctl.restype = ctypes.c_int
+    return lambda: prctl(1, int(signal.SIGTERM))  # 1: PR_SET_PDEATHSIG
 
 
 class SpawnedServers:
@@ -140,7 +146,8 @@ class SpawnedServers:
         if busy:
             raise ConfigError(f"stages.annotate.spawn.port: 127.0.0.1 port(s) {busy} are in use (another server, or one left running?): choose another `port`")
         self.log_dir.mkdir(parents=True, exist_ok=True)
-        linux_main = sys.platform.startswith("linux") and threading.current_thread() is threading.main_thread()
+        # the kernel's parent-death signal follows the starting *thread*: only the main one lives as long as the run
+        die_with_us = _pdeathsig_setter() if threading.current_thread() is threading.main_thread() else None
         self._t0 = time.perf_counter()
         try:
             for i, cmd in enumerate(cmds):
@@ -154,7 +161,7 @@ class SpawnedServers:
                 self.procs.append(subprocess.Popen(
                     cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env,
                     start_new_session=True,  # its own process group: Ctrl-C is ours, stop() ends the whole group
-                    preexec_fn=_die_with_parent if linux_main else None,
+                    preexec_fn=die_with_us,
                 ))
         except BaseException:
             self.stop()

@@ -1,5 +1,5 @@
 """Command line: ``focal-prep run | status | unlock | plan | verify | audit | inspect | review |
-eval | manifest | export | convert | demo``.
+eval | qc | manifest | export | convert | demo``.
 
 Heavy imports (lerobot, torch, rerun) happen inside the commands that need them, so that
 ``focal-prep --help`` answers at once.
@@ -251,6 +251,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return commands.annotations_command(args) if args.eval_command == "annotations" else commands.masks_command(args)
 
 
+def cmd_qc(args: argparse.Namespace) -> int:
+    from .qc.command import qc_command
+
+    return qc_command(args)
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from .errors import ConfigError
 
@@ -266,6 +272,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
         res = make_robosuite_demo(Path(args.out), episodes_per_task=args.episodes_per_task, size=args.size, seed=args.seed, max_frames=args.max_frames)
         secs = res["seconds_per_episode"]
         print(f"wrote {args.out}: {len(secs)} episodes, frames {res['frames']}, {sum(secs) / len(secs):.1f} s per episode")
+        return 0
+    if args.kind == "faults":
+        from .demo.faults import make_faults_demo
+
+        print(f"wrote {make_faults_demo(Path(args.out), size=args.size, seed=args.seed)} (the injected faults: faults.json)")
         return 0
     from .demo.synthetic import make_synthetic_demo
 
@@ -405,9 +416,19 @@ def build_parser() -> argparse.ArgumentParser:
         e.add_argument("--report", metavar="DIR", help="write an offline HTML report (PNG plots, needs the report extra) into DIR")
     ev.set_defaults(func=cmd_eval)
 
+    q = sub.add_parser("qc", help="quality measurements of every episode (idle, frozen/black frames, timing, jumps, success, ...): table, --json, --report")
+    q.add_argument("target", help="release folder (or manifest.json), or a run config (reads the qc stage's cache: `focal-prep run CONFIG --stage qc`)")
+    q.add_argument("--episodes", help="episode indices, e.g. '0,2-4'")
+    q.add_argument("--where", help="a release: list what this load-time filter keeps, e.g. 'not idle and success' (docs/qc.md)")
+    q.add_argument("--json", action="store_true", help="one object per episode with every measurement, its version and the flags")
+    q.add_argument("--report", metavar="DIR", help="write an offline HTML report (PNG plots, needs the report extra) into DIR")
+    q.add_argument("--strict", action="store_true", help="exit 1 when any listed episode is flagged")
+    q.set_defaults(func=cmd_qc)
+
     d = sub.add_parser("demo", help="generate a demo dataset: robosuite (simulator, needs the sim extra) or synthetic (drawn, for tests)")
     d.add_argument("out")
-    d.add_argument("--kind", choices=["robosuite", "synthetic"], default="robosuite")
+    d.add_argument("--kind", choices=["robosuite", "synthetic", "faults"], default="robosuite",
+                   help="faults: the synthetic tabletop with injected faults for focal-prep qc (faults.json lists them)")
     d.add_argument("--max-frames", type=int, default=None, help="robosuite: stop recording an episode after this many frames")
     d.add_argument("--episodes-per-task", type=int, default=2)
     d.add_argument("--size", type=int, default=128)

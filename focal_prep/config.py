@@ -440,6 +440,80 @@ class ReleaseParams(Strict):
     shard_rows: int = Field(65536, ge=1, description="Rows per numeric shard.")
 
 
+# --- qc stage (issue 29): measurements per episode, flags, camera calibration (docs/qc.md) ------------
+class QcIdleParams(Strict):
+    """Idle (no-op) frames and when an episode counts as idle."""
+
+    mode: Literal["command", "target"] = Field("command", description=(
+        "command: actions are velocity / delta commands (robosuite, LIBERO): idle when the motion dims' norm is below threshold "
+        "and the gripper dims repeat the previous frame's (openvla's no-op rule); target: absolute targets (joint positions, "
+        "next_state): idle when the action moved less than threshold since the previous frame"))
+    motion_dims: list[int] | None = Field(None, description="command: action dims of the arm's motion (default: all but gripper_dims)")
+    gripper_dims: list[int] = Field(default_factory=lambda: [-1], description="command: action dims of the gripper")
+    threshold: float = Field(1e-4, ge=0, description="norm below which the arm does not move")
+    min_frames: int = Field(1, ge=1, description="shorter idle runs are not idle")
+    max_seconds: float = Field(2.0, gt=0, description="flag `idle`: an idle run at least this long ...")
+    max_fraction: float = Field(0.5, gt=0, le=1, description="... or at least this fraction of the episode idle")
+
+
+class QcFrameParams(Strict):
+    check: bool = Field(True, description="decode every frame of the views and measure duplicated, frozen and black frames")
+    views: list[str] | None = Field(None, description="views measured (default: the run's geometry and motion views)")
+    max_diff: float = Field(0.1, ge=0, description="a frame whose mean |diff| (0..255) to the previous one is at most this is a duplicate")
+    frozen_min_seconds: float = Field(0.5, gt=0, description="flag `frozen:<view>`: duplicates in a row while the robot is not idle, at least this long")
+    max_duplicated_fraction: float = Field(0.25, ge=0, le=1, description="flag `duplicated:<view>`: more of the non-idle frames are duplicates")
+    black_max_mean: float = Field(10.0, ge=0, description="flag `black:<view>`: a frame whose mean level (0..255) is at most this")
+
+
+class QcTimingParams(Strict):
+    max_gap_factor: float = Field(2.0, gt=1, description="flag `timestamp_gap`: a step of the acquisition clock longer than this many 1/fps")
+    max_jitter_factor: float = Field(0.25, gt=0, description="flag `timestamp_jitter`: std of (step - 1/fps) above this many 1/fps")
+
+
+class QcJumpParams(Strict):
+    factor: float = Field(8.0, gt=1, description="a jump: the step changes by more than this many times the dimension's 90th-percentile step in one frame")
+    flag: list[Literal["state", "action"]] = Field(default_factory=lambda: ["state"], description=(
+        "signals whose jumps are flagged (`state_jump`, `action_jump`); scripted experts switch commands abruptly, so action "
+        "jumps are recorded but not flagged by default"))
+
+
+class QcReplayParams(Strict):
+    max_mean_abs_diff: float = Field(8.0, gt=0, description="flag `replay_drift`: a replayed frame differs from the recorded one by more (0..255)")
+
+
+class QcCalibrationParams(Strict):
+    """Where camera intrinsics and extrinsics come from. Unset fields come from a `replay` mask
+    source, a `sim-events` annotator (the raw states) and a `sim` sidecar's meta.json (the MuJoCo
+    camera and orientation of each view)."""
+
+    source: Literal["auto", "mujoco", "camera-info", "none"] = Field("auto", description=(
+        "auto: mujoco when recorded states are configured (here, a replay mask source or a sim-events annotator), else "
+        "camera-info when the dataset has meta/camera_info.json (focal-prep convert), else none"))
+    format: Literal["robomimic-hdf5", "robocasa-extras"] | None = Field(None, description="mujoco: layout of the recorded states (docs/replay.md)")
+    path: Path | None = Field(None, description="mujoco: the HDF5 file or the folder holding extras/")
+    asset_paths: list[str] | None = Field(None, description="mujoco: folders searched for meshes the XML names ('package:NAME/sub')")
+    cameras: dict[str, str] | None = Field(None, description="mujoco: dataset view -> MuJoCo camera")
+    orientation: Literal["none", "flipud", "rot180"] | None = Field(None, description="mujoco: how the render relates to the dataset's images (default flipud)")
+    kinematics: Literal["state", "previous-substep"] | None = Field(None, description="mujoco: the pose the observation was rendered with (as the replay source)")
+    episode_map: Literal["index", "actions"] | None = Field(None, description="mujoco: how dataset episodes pair with raw ones (default index)")
+    end_effector_site: str | None = Field(None, description="mujoco: the end-effector site (default: the first site named *grip_site)")
+
+
+class QcParams(Strict):
+    """The qc stage: measurements of every episode, with the thresholds that flag them."""
+
+    action_key: str | None = Field(None, description="the action column (default: action or actions, whichever the dataset has)")
+    state_key: str | None = Field(None, description="the state column (default: observation.state or state)")
+    success_key: str | None = Field(None, description="a per-frame success column (default: next.success or success); an episode succeeded when any frame says so")
+    idle: QcIdleParams = QcIdleParams()
+    frames: QcFrameParams = QcFrameParams()
+    timing: QcTimingParams = QcTimingParams()
+    jumps: QcJumpParams = QcJumpParams()
+    replay_drift: QcReplayParams = QcReplayParams()
+    calibration: QcCalibrationParams = QcCalibrationParams()
+# --- end qc stage ---------------------------------------------------------------------------------
+
+
 class StagesConfig(Strict):
     ingest: IngestParams = IngestParams()
     annotate: AnnotateParams | None = None
@@ -447,6 +521,7 @@ class StagesConfig(Strict):
     geometry: GeometryParams = GeometryParams()
     motion: MotionParams = MotionParams()
     stats: StatsParams = StatsParams()
+    qc: QcParams = QcParams()
     release: ReleaseParams | None = None
 
 
@@ -554,6 +629,10 @@ class TaskSpec(Strict):
         default_factory=dict,
         description="entity -> detection phrase for open-vocabulary mask sources (default: the entity name, see `phrase`)",
     )
+    # left out of dumps when unset, so manifests (and their hashes in fingerprints) without it stay as they were
+    success_when: list[str] | None = Field(None, exclude_if=lambda v: v is None, description=(
+        "qc: relations that hold on the last frame of a successful episode, judged by the sim-events rules on the recorded "
+        "states, e.g. [on(red_cube, green_cube)]; LIBERO's BDDL goal predicates"))
 
     def phrase(self, entity: str) -> str:
         """The detection phrase of an entity: the manifest's, else the name with its instance
@@ -577,6 +656,13 @@ class TaskSpec(Strict):
                 unknown = [e for e in parse_event(st.starts_when)[1] if e not in known]
                 if unknown:
                     raise ValueError(f"subtasks[{i}].starts_when names entities {unknown} that the task does not list {sorted(known)}")
+        for i, cond in enumerate(self.success_when or []):
+            kind, args = parse_event(cond)
+            if kind not in ("on", "in", "open", "close"):
+                raise ValueError(f"success_when[{i}] {cond!r}: a success condition is a relation that holds at the end (on, in, open, close), not the event {kind!r}")
+            unknown = [e for e in args if e not in known]
+            if unknown:
+                raise ValueError(f"success_when[{i}] names entities {unknown} that the task does not list {sorted(known)}")
         stray = sorted(set(self.phrases) - known)
         if stray:
             raise ValueError(f"phrases name entities {stray} that the task does not list {sorted(known)}")
@@ -599,9 +685,18 @@ class TaskManifest(Strict):
 # ----------------------------------------------------------------------------- MCAP conversion
 
 
+class StaticTransform(Strict):
+    """A fixed camera pose: base_from_camera, as a ROS static transform gives it."""
+
+    frame: str = Field("base", description="the parent frame (the robot's base)")
+    translation: tuple[float, float, float] = Field(description="metres")
+    rotation_xyzw: tuple[float, float, float, float] = Field(description="unit quaternion, ROS order (x, y, z, w)")
+
+
 class CameraTopic(Strict):
     topic: str = Field(description="sensor_msgs/CompressedImage or Image, or foxglove.CompressedImage or RawImage")
     info_topic: str | None = Field(None, description="sensor_msgs/CameraInfo or foxglove.CameraCalibration")
+    extrinsics: StaticTransform | None = Field(None, description="the camera's pose in the robot's base frame (its optical frame: x right, y down, z forward)")
 
 
 class JointsSignal(Strict):

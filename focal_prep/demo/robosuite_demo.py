@@ -205,7 +205,9 @@ def run_episode(env, task: str, lut: np.ndarray, seed: int, max_frames: int | No
 
 def task_manifest() -> dict:
     return {"tasks": [
-        {"task": t, "entities": sorted({e for _, ents, _ in subs for e in ents}), "subtasks": [{"description": d, "entities": e} for d, e, _ in subs]}
+        {"task": t, "entities": sorted({e for _, ents, _ in subs for e in ents}),
+         "success_when": [f"on({op[1]}, {op[2]})" for _, _, op in subs if op[0] == "place"],  # the placements hold at the end
+         "subtasks": [{"description": d, "entities": e} for d, e, _ in subs]}
         for t, subs in TASKS.items()
     ]}
 

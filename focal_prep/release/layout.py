@@ -5,11 +5,13 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-SCHEMA_VERSION = "focal-prep/release@2"
+SCHEMA_VERSION = "focal-prep/release@3"
 # @1 kept every episode's fingerprint, annotation provenance, stage fingerprints and split
 # membership inside manifest.json (which then grew with the dataset); @2 moved them into
-# episodes.parquet.
-OLDER_SCHEMAS = ("focal-prep/release@1",)
+# episodes.parquet; @3 added the quality measurements and camera calibration (episodes.parquet
+# quality columns, rows.parquet `idle` and `camera_extrinsics`, manifest `quality`, `cameras`).
+OLDER_SCHEMAS = ("focal-prep/release@1",)  # not readable by this focal-prep
+READABLE_SCHEMAS = ("focal-prep/release@2", SCHEMA_VERSION)  # read and verified (@2: without the quality checks)
 MANIFEST = "manifest.json"
 ROWS = "rows.parquet"
 EPISODES = "episodes.parquet"

@@ -28,9 +28,14 @@ class ReleaseReader:
 
     ``reader[i]`` is row i (0-based position in the release, ordered by episode then frame);
     ``reader.get(episode, frame)`` and ``reader.by_index(global_index)`` join on the keys.
+
+    ``where="not idle and success"`` (``focal_prep.release.predicate``) keeps the rows it selects:
+    ``len``, ``reader[i]`` (the i-th selected row), ``column`` and ``get``/``by_index`` (a row left
+    out is a KeyError) see only them; ``position`` and ``target`` keep the release's row positions.
+    The release itself is unchanged.
     """
 
-    def __init__(self, path: str | Path, scopes: tuple[str, ...] = ("subtask",), raw: bool = False) -> None:
+    def __init__(self, path: str | Path, scopes: tuple[str, ...] = ("subtask",), raw: bool = False, where: str | None = None) -> None:
         self.root = _release_dir(path)
         self.manifest = json.loads((self.root / MANIFEST).read_text())
         self.scopes = tuple(scopes)
@@ -47,6 +52,12 @@ class ReleaseReader:
         self._open: dict[str, np.ndarray] = {}
         self._table = None  # rows.parquet as Arrow, loaded on first use in each process
         self._episodes = None  # episodes.parquet likewise
+        self.where = where
+        self._selection: np.ndarray | None = None  # selected row positions (with `where`), computed on first use
+        if where is not None:
+            from .predicate import parse
+
+            self._predicate = parse(where)  # a bad filter is named now, not at the first row
 
     # ------------------------------------------------------------------ the row table, lazily
     @property
@@ -83,11 +94,42 @@ class ReleaseReader:
         return row
 
     def __len__(self) -> int:
-        return self._n
+        return self._n if self.where is None else len(self.selection)
 
     def column(self, name: str) -> list:
-        """A column of rows.parquet (validity, masses, subtask text, ...), in row order."""
+        """A column of rows.parquet (validity, masses, subtask text, ...), in row order (the
+        selected rows with ``where``)."""
+        if self.where is not None:
+            return self.table[name].take(self.selection).to_pylist()
         return self.table[name].to_pylist()
+
+    # ------------------------------------------------------------------ the selection (`where`)
+    @property
+    def selection(self) -> np.ndarray:
+        """Row positions the filter selects (every row without one), sorted."""
+        if self.where is None:
+            return np.arange(self._n, dtype=np.int64)
+        if self._selection is None:
+            from .predicate import select_rows
+
+            self._selection = select_rows(self._predicate, self.table, self.episodes)
+        return self._selection
+
+    def _selected(self, i: int) -> int:
+        """The release row of the i-th selected row."""
+        if self.where is None:
+            return i
+        if not 0 <= i < len(self.selection):
+            raise IndexError(i)
+        return int(self.selection[i])
+
+    def _kept(self, pos: int) -> int:
+        """``pos`` (a release row) if the filter keeps it, else a KeyError naming the filter."""
+        if self.where is not None:
+            j = int(np.searchsorted(self.selection, pos))
+            if j >= len(self.selection) or self.selection[j] != pos:
+                raise KeyError(f"row {pos} of release {self.root} is left out by where={self.where!r}")
+        return pos
 
     # pickling ships paths only: each worker process reopens the table and shards lazily
     def __getstate__(self) -> dict[str, Any]:
@@ -95,6 +137,7 @@ class ReleaseReader:
         d["_open"] = {}
         d["_table"] = None
         d["_episodes"] = None
+        d["_selection"] = None
         for k in ("_keys", "_key_code", "_index_order"):
             d.pop(k, None)
         return d
@@ -117,7 +160,11 @@ class ReleaseReader:
         return ((x - mean) / std).astype(np.float32)
 
     def __getitem__(self, i: int) -> dict[str, Any]:
-        if not 0 <= i < len(self):
+        return self._row(self._selected(i))
+
+    def _row(self, i: int) -> dict[str, Any]:
+        """Row ``i`` of the release (its position, whatever the filter)."""
+        if not 0 <= i < self._n:
             raise IndexError(i)
         t = self.table
         row = lambda c: t[c][i].as_py()  # noqa: E731
@@ -144,25 +191,25 @@ class ReleaseReader:
         raise KeyError(f"release {self.root} has no row for episode {episode_index}, frame {frame_index}")
 
     def get(self, episode_index: int, frame_index: int) -> dict[str, Any]:
-        return self[self.position(episode_index, frame_index)]
+        return self._row(self._kept(self.position(episode_index, frame_index)))
 
     def by_index(self, global_index: int) -> dict[str, Any]:
         self.table
         idx = self._keys["index"]
         j = int(np.searchsorted(idx[self._index_order], int(global_index)))
         if j < len(idx) and idx[self._index_order[j]] == int(global_index):
-            return self[int(self._index_order[j])]
+            return self._row(self._kept(int(self._index_order[j])))
         raise KeyError(f"release {self.root} has no row with index {global_index}")
 
 
-def torch_dataset(path: str | Path, scopes: tuple[str, ...] = ("subtask",), raw: bool = False):
-    """A ``torch.utils.data.Dataset`` over a release (tensors for targets)."""
+def torch_dataset(path: str | Path, scopes: tuple[str, ...] = ("subtask",), raw: bool = False, where: str | None = None):
+    """A ``torch.utils.data.Dataset`` over a release (tensors for targets); ``where`` filters rows."""
     import torch
     from torch.utils.data import Dataset
 
     class ReleaseTorchDataset(Dataset):
         def __init__(self) -> None:
-            self.reader = ReleaseReader(path, scopes, raw)
+            self.reader = ReleaseReader(path, scopes, raw, where=where)
 
         def __len__(self) -> int:
             return len(self.reader)
@@ -172,6 +219,7 @@ def torch_dataset(path: str | Path, scopes: tuple[str, ...] = ("subtask",), raw:
             return {k: torch.from_numpy(v) if isinstance(v, np.ndarray) else v for k, v in row.items()}
 
         def get(self, episode_index: int, frame_index: int) -> dict[str, Any]:
-            return self[self.reader.position(episode_index, frame_index)]
+            row = self.reader.get(episode_index, frame_index)
+            return {k: torch.from_numpy(v) if isinstance(v, np.ndarray) else v for k, v in row.items()}
 
     return ReleaseTorchDataset()

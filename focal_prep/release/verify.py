@@ -22,8 +22,8 @@ import pyarrow.parquet as pq
 from ..hashing import sha256_file, sha256_json
 from ..math.schedule import clip_frames
 from ..math.stats import Moments, finalize
-from .layout import (BRANCH_DIMS, EPISODES, MANIFEST, OLDER_SCHEMAS, ROWS, SCHEMA_VERSION, SCOPES, STATS, episode_fingerprints_digest,
-                     fingerprint_column)
+from .layout import (BRANCH_DIMS, EPISODES, MANIFEST, OLDER_SCHEMAS, READABLE_SCHEMAS, ROWS, SCHEMA_VERSION, SCOPES, STATS,
+                     episode_fingerprints_digest, fingerprint_column)
 from .schema import schema_errors
 
 DIGEST_FIELD = "manifest_digest"
@@ -79,7 +79,7 @@ def verify_release(path: Path, config: str | Path | None = None, stats_rtol: flo
         rep.add("manifest is JSON", False, str(e))
         return rep
     found = man.get("schema_version") if isinstance(man, dict) else None
-    if found != SCHEMA_VERSION:
+    if found not in READABLE_SCHEMAS:
         why = (f"{found} is an older release layout (per-episode provenance inside manifest.json); this focal-prep reads {SCHEMA_VERSION}: "
                "verify it with the focal-prep version that wrote it (manifest code.focal_prep), or rebuild the release"
                if found in OLDER_SCHEMAS else f"{found!r} is not a release schema this focal-prep knows (it reads {SCHEMA_VERSION})")
@@ -225,6 +225,10 @@ def verify_release(path: Path, config: str | Path | None = None, stats_rtol: flo
                                     f"count {info['count']} vs {m.count}, floored {len(info['floored_dims'])} vs {len(f['floored_dims'])}")
             rep.add(f"statistics {b}/{s} re-derived", ok, detail)
 
+    if found == SCHEMA_VERSION:  # @3: quality columns and calibration (an @2 release has none)
+        from .verify_quality import check_quality
+
+        check_quality(rep, root, man)
     if config is not None:
         _check_fingerprints(rep, man, Path(config))
     return rep

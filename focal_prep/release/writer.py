@@ -103,6 +103,9 @@ ROW_TYPES = {
 for _s in SCOPES:
     ROW_TYPES |= {f"geometry_valid_{_s}": pa.bool_(), f"geometry_view_valid_{_s}": pa.list_(pa.bool_()), f"geometry_view_mass_{_s}": pa.list_(pa.float32()),
                   f"motion_valid_{_s}": pa.bool_(), f"motion_mass_{_s}": pa.float32()}
+# @3 (issue 29): the qc stage's per-frame idle mask, and per view (manifest cameras.views order)
+# the camera's 4x4 world_from_camera, row-major (null where the episode has no calibration)
+ROW_TYPES |= {"idle": pa.bool_(), "camera_extrinsics": pa.list_(pa.float32())}
 ROW_SCHEMA = pa.schema([(k, t) for k, t in ROW_TYPES.items()])
 
 
@@ -124,6 +127,9 @@ def episode_rows(e: dict[str, Any], geo: dict[str, np.ndarray] | None, mot: dict
         sub = subtask_of_frames(ann.starts, T)
         c |= {"subtask_index": np.asarray(sub, np.int32), "subtask_text": [ann.subtasks[i].description for i in sub],
               "entities": [list(ann.subtasks[i].entities) for i in sub]}
+    qc = e.get("qc_frames")
+    c["idle"] = np.asarray(qc["idle"], bool) if qc is not None else zeros_b
+    c["camera_extrinsics"] = camera_extrinsics_rows(qc, T)
     c["motion_clip_complete"] = np.asarray(mot["clip_complete"], bool) if mot is not None else zeros_b
     c["motion_crosses_boundary"] = np.asarray(mot["crosses_boundary"], bool) if mot is not None else zeros_b
     for s in SCOPES:
@@ -135,12 +141,42 @@ def episode_rows(e: dict[str, Any], geo: dict[str, np.ndarray] | None, mot: dict
     return c
 
 
+def camera_extrinsics_rows(qc: dict[str, np.ndarray] | None, T: int) -> np.ndarray | None:
+    """[T, V*16] float32 world_from_camera per row (NaN for a view without extrinsics), or None."""
+    if qc is None or "world_from_camera" not in qc:
+        return None
+    w = np.asarray(qc["world_from_camera"], np.float32)
+    if w.shape[0] != T:
+        raise ReleaseError(f"qc calibration has {w.shape[0]} frames, the episode {T}")
+    return w.reshape(T, -1)
+
+
+def _nullable_list_rows(vals: list[np.ndarray | None], lengths: list[int], typ) -> pa.Array:
+    """One list per row from per-episode [T, W] arrays, all rows null for a None episode."""
+    widths, flat, valid = [], [], []
+    for v, T in zip(vals, lengths):
+        if v is None:
+            widths.append(np.zeros(T, np.int32))
+            valid.append(np.zeros(T, bool))
+        else:
+            widths.append(np.full(T, v.shape[1], np.int32))
+            flat.append(v.reshape(-1))
+            valid.append(np.ones(T, bool))
+    w = np.concatenate(widths) if widths else np.zeros(0, np.int32)
+    offsets = pa.array(np.concatenate([[0], np.cumsum(w)]).astype(np.int32), pa.int32())
+    values = pa.array(np.concatenate(flat).astype(np.float32) if flat else np.zeros(0, np.float32), typ.value_type)
+    mask = pa.array(~np.concatenate(valid)) if valid else None
+    return pa.ListArray.from_arrays(offsets, values, type=typ, mask=mask)
+
+
 def rows_table(parts: list[dict[str, Any]]) -> pa.Table:
     """The rows of some episodes (``episode_rows`` outputs, in order) as one Arrow table."""
     cols = {}
     for k, typ in ROW_TYPES.items():
         vals = [p[k] for p in parts]
-        if k == "entities":
+        if k == "camera_extrinsics":
+            cols[k] = _nullable_list_rows(vals, [len(p["frame_index"]) for p in parts], typ)
+        elif k == "entities":
             cols[k] = pa.array([x for v in vals for x in v], type=typ)
         elif isinstance(typ, pa.ListType):  # [T, V] per episode -> one list of V values per row
             flat = np.concatenate([v.reshape(-1) for v in vals]) if vals else np.zeros(0)
@@ -162,7 +198,46 @@ def episode_schema(episode_stages: list[str]) -> pa.Schema:
         *[(fingerprint_column(s), pa.string()) for s in episode_stages],
         ("annotator", pa.string()), ("raw_response", pa.string()), ("validation", pa.string()), ("repairs", pa.list_(pa.string())),
         ("review_state", pa.string()), ("subtask_starts", pa.list_(pa.int64())),
+        *QUALITY_COLUMNS.items(),
     ])
+
+
+# @3 (issue 29): the qc stage's measurements of each episode (docs/release-format.md). `qc` is
+# the whole evidence (canonical JSON: every measurement with its version, and the flags); the
+# other columns are its headline numbers, for filters (`where=`) and tables.
+QUALITY_COLUMNS = {
+    "qc": pa.string(), "qc_flags": pa.list_(pa.string()), "flagged": pa.bool_(),
+    "idle_frames": pa.int64(), "idle_fraction": pa.float64(), "longest_idle_s": pa.float64(),
+    "frozen_frames": pa.int64(), "black_frames": pa.int64(), "duplicated_frames": pa.int64(),
+    "max_step_s": pa.float64(), "jitter_s": pa.float64(), "timestamp_gaps": pa.int64(),
+    "state_jumps": pa.int64(), "action_jumps": pa.int64(), "replay_drift": pa.float64(),
+    "success": pa.bool_(), "camera_calibration": pa.string(),
+}
+
+
+def quality_record(q: dict[str, Any] | None) -> dict[str, Any]:
+    """The quality columns of one episode from its qc.json (all null for an excluded episode)."""
+    if q is None:
+        return {k: None for k in QUALITY_COLUMNS}
+    canon = lambda x: json.dumps(x, sort_keys=True, separators=(",", ":"), ensure_ascii=False)  # noqa: E731
+    m = q["measurements"]
+    idle, views, tm, jumps = m["idle"], (m.get("frames") or {}).get("views") or {}, m["timing"], m.get("jumps") or {}
+    cal = m.get("calibration")
+    return {
+        "qc": canon({"format": q["format"], "measurements": m, "flags": q["flags"]}), "qc_flags": list(q["flags"]), "flagged": bool(q["flags"]),
+        "idle_frames": idle.get("frames") if idle.get("available") else None,
+        "idle_fraction": idle.get("fraction") if idle.get("available") else None,
+        "longest_idle_s": idle.get("longest_s") if idle.get("available") else None,
+        "frozen_frames": sum(f["frozen_frames"] for f in views.values()) if views else None,
+        "black_frames": sum(len(f["black_frames"]) for f in views.values()) if views else None,
+        "duplicated_frames": sum(f["duplicated_frames"] for f in views.values()) if views else None,
+        "max_step_s": tm.get("max_step_s"), "jitter_s": tm.get("jitter_s"), "timestamp_gaps": len(tm.get("gap_frames") or []),
+        "state_jumps": len(jumps["state"]["frames"]) if "state" in jumps else None,
+        "action_jumps": len(jumps["action"]["frames"]) if "action" in jumps else None,
+        "replay_drift": (m.get("replay_drift") or {}).get("max_mean_abs_diff"),
+        "success": (m.get("success") or {}).get("value"),
+        "camera_calibration": canon(cal) if cal else None,
+    }
 
 
 def episode_record(e: dict[str, Any], episode_stages: list[str]) -> dict[str, Any]:
@@ -173,10 +248,11 @@ def episode_record(e: dict[str, Any], episode_stages: list[str]) -> dict[str, An
     rec = {"episode_index": info["episode_index"], "length": info["length"], "global_from": info["global_from"], "fingerprint": info["fingerprint"],
            "split": e["split"], "task": info["task"], "excluded": e["excluded"]}
     rec |= {fingerprint_column(s): e["stage_fingerprints"].get(s) for s in episode_stages}
+    quality = quality_record(e.get("qc_record"))
     if a is None:
-        return rec | {"annotator": None, "raw_response": None, "validation": None, "repairs": None, "review_state": None, "subtask_starts": None}
+        return rec | {"annotator": None, "raw_response": None, "validation": None, "repairs": None, "review_state": None, "subtask_starts": None} | quality
     return rec | {"annotator": canon(a.annotator), "raw_response": canon(a.raw_response), "validation": canon(a.validation),
-                  "repairs": list(a.repairs), "review_state": a.review_state, "subtask_starts": list(a.starts)}
+                  "repairs": list(a.repairs), "review_state": a.review_state, "subtask_starts": list(a.starts)} | quality
 
 
 class GroupedParquet:
@@ -208,6 +284,46 @@ class GroupedParquet:
             self.writer.write_table(self.schema.empty_table())
         self.writer.close()
         return self.count
+
+
+def load_qc(e: dict[str, Any]) -> dict[str, Any]:
+    """The episode with its qc unit's outputs loaded (``qc``: the unit folder, or None)."""
+    d = e.get("qc")
+    if d is None:
+        return e | {"qc_record": None, "qc_frames": None}
+    from ..atomic import load_npz
+
+    return e | {"qc_record": json.loads((Path(d) / "qc.json").read_text()), "qc_frames": load_npz(Path(d) / "frames.npz")}
+
+
+class QualityCounts:
+    """What the manifest says of the quality columns (fixed size: counts per flag, not lists)."""
+
+    def __init__(self) -> None:
+        self.measured = self.flagged = self.idle_rows = self.calibrated = 0
+        self.flags: dict[str, int] = {}
+        self.success = {"true": 0, "false": 0, "unknown": 0}
+        self.calibration_sources: set[str] = set()
+
+    def add(self, e: dict[str, Any], T: int) -> None:
+        q = e.get("qc_record")
+        if q is None:
+            return
+        self.measured += 1
+        self.flagged += bool(q["flags"])
+        for f in q["flags"]:
+            self.flags[f] = self.flags.get(f, 0) + 1
+        self.idle_rows += int(np.asarray(e["qc_frames"]["idle"]).sum())
+        v = (q["measurements"].get("success") or {}).get("value")
+        self.success["unknown" if v is None else str(bool(v)).lower()] += 1
+        cal = q["measurements"].get("calibration")
+        if cal:
+            self.calibrated += 1
+            self.calibration_sources.add(cal["source"])
+
+    def to_json(self) -> dict[str, Any]:
+        return {"episodes": self.measured, "flagged_episodes": self.flagged, "flags": dict(sorted(self.flags.items())),
+                "idle_rows": self.idle_rows, "success": self.success}
 
 
 def parquet_bytes(table: pa.Table) -> bytes:
@@ -261,10 +377,13 @@ def write_release(final_dir: Path, fingerprint: str, episodes: Iterable[dict[str
         eps = GroupedParquet(tmp / EPISODES, episode_schema(episode_stages), lambda recs: pa.Table.from_pylist(recs, schema=episode_schema(episode_stages)), EPISODE_GROUP_ROWS)
         counts: dict[str, Any] = {"rows": 0, **{b: {s: 0 for s in SCOPES} for b in BRANCH_DIMS}}
         splits: dict[str, dict[str, int]] = {}
+        quality = QualityCounts()
         try:
             for e in episodes:
                 T = e["info"]["length"]
                 arrays = {b: (load_npz(e[b]) if e[b] is not None else None) for b in BRANCH_DIMS}  # one episode in memory
+                e = load_qc(e)
+                quality.add(e, T)
                 for (b, s), st in streams.items():
                     st.write(arrays[b][f"target|{s}"] if arrays[b] is not None else np.zeros((T, BRANCH_DIMS[b]), np.float32))
                     if arrays[b] is not None:
@@ -291,6 +410,9 @@ def write_release(final_dir: Path, fingerprint: str, episodes: Iterable[dict[str
             "statistics_file": _file_entry(tmp, STATS),
             "shards": shards,
         }
+        if "quality" in manifest:  # the qc stage ran (a release stage of @3)
+            manifest["quality"] = {**manifest["quality"], **quality.to_json()}
+            manifest["cameras"] = {**manifest.get("cameras", {}), "calibrated_episodes": quality.calibrated, "sources": sorted(quality.calibration_sources)}
         from .card import write_card
         from .schema import validate_manifest
         from .verify import DIGEST_FIELD, manifest_digest

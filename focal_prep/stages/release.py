@@ -21,7 +21,7 @@ from .common import SCOPES
 
 class ReleaseStage(Stage):
     name = "release"
-    version = "2"  # 2: release layout @2 (per-episode provenance in episodes.parquet)
+    version = "3"  # 2: release layout @2 (per-episode provenance in episodes.parquet); 3: @3 (quality measurements, calibration)
 
     def params(self, config: RunConfig) -> dict[str, Any]:
         p = config.stages.release
@@ -68,6 +68,7 @@ class ReleaseStage(Stage):
                     "annotation": read_annotation(ctx.upstream_all["annotate"][e.episode_index]) if ok else None,
                     "geometry": ctx.upstream_all["pool"][e.episode_index] / "geometry.npz" if ok else None,
                     "motion": ctx.upstream_all["pool"][e.episode_index] / "motion.npz" if ok else None,
+                    "qc": ctx.upstream_all["qc"][e.episode_index] if ok and "qc" in ctx.upstream_all else None,
                     "excluded": ex,
                     "stage_fingerprints": {k: v.get(str(e.episode_index)) for k, v in episode_fps.items()},
                 }
@@ -104,6 +105,13 @@ class ReleaseStage(Stage):
             "statistics": stats_info,
             "excluded_episodes": {str(k): v for k, v in sorted(ctx.excluded.items())},
         }
+        if "qc" in ctx.upstream_all:  # the qc stage's measurement versions; the writer adds the counts
+            qc_params = _record(ctx, "qc")["params"]
+            cal = qc_params.get("calibration")
+            from ..qc.cameras import CONVENTION
+
+            manifest["quality"] = {"format": qc_params["format"], "measurements": qc_params["measurements"]}
+            manifest["cameras"] = {"convention": CONVENTION, "views": list(cal["views"]) if cal else [], "source": cal["source"] if cal else None}
         from ..engine.store import UnitStore
 
         return write_release(final, ctx.fingerprint, episodes(), stats_dir, manifest, p.shard_rows,

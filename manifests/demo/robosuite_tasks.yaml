@@ -6,6 +6,9 @@ tasks:
   - blue_cube
   - green_cube
   - red_cube
+  success_when:                   # qc: relations on the last frame (sim-events rules on the recorded states)
+  - on(red_cube, green_cube)
+  - on(blue_cube, red_cube)
   subtasks:
   - description: pick up the red cube
     entities:
@@ -25,6 +28,8 @@ tasks:
   entities:
   - blue_cube
   - green_cube
+  success_when:
+  - on(blue_cube, green_cube)
   subtasks:
   - description: pick up the blue cube
     entities:

@@ -31,6 +31,7 @@ from ..config import McapConvertConfig
 from ..errors import ConfigError, DataError
 from ..hashing import sha256_file
 from .align import AlignReport, hold, interpolate, make_grid, nearest, stats
+from .calibration import episode_calibration
 from .mcap_messages import (CAMERA_INFO_TYPES, IMAGE_TYPES, JOINT_STATE_TYPES, Sample, Streams, camera_info, decode_image,
                             header_stamp, joint_vector)
 from .rosbags_reader import RecordingBusy, read_bag, rosbag2_storage
@@ -450,7 +451,8 @@ def _write_dataset(out: Path, cfg: McapConvertConfig, usable: list[dict], cache:
             ds.add_frame({**{v: imgs[v][t] for v in cfg.cameras}, "observation.state": st[t], "action": act[t],
                         "acquisition_time": acq[t : t + 1], "task": task})
         ds.save_episode()
-        camera_meta.append({"episode_index": ep, "recording": rec["file"], "sha256": rec["sha256"], "camera_info": rec["camera_info"], "report": rec["report"]})
+        camera_meta.append({"episode_index": ep, "recording": rec["file"], "sha256": rec["sha256"],
+                            "camera_info": episode_calibration(rec["camera_info"], cfg.cameras), "report": rec["report"]})
     ds.finalize()
     write_json_atomic(tmp / "meta" / "camera_info.json", {"episodes": camera_meta})
     write_json_atomic(tmp / "meta" / STATE_FILE, state)

@@ -293,9 +293,11 @@ def cmd_manifest(args: argparse.Namespace) -> int:
 def cmd_export(args: argparse.Namespace) -> int:
     from .export.lerobot_language import export_lerobot
 
-    res = export_lerobot(read_release_manifest(args.release), Path(args.dataset), Path(args.out), extras=not args.no_extras)
+    res = export_lerobot(read_release_manifest(args.release), Path(args.dataset), Path(args.out), extras=not args.no_extras, where=args.where)
     print(f"wrote {res['path']}: {res['episodes']} episodes, {res['subtask_rows']} subtask rows in {res['column']}"
           + (f", extra features {', '.join(res['extras'])}" if res["extras"] else "") + f" (LeRobot validator: {res['validator']})")
+    if args.where:
+        print(f"  where {args.where!r}: source episodes {res['source_episodes']} (the release is unchanged)")
     return 0
 
 
@@ -463,6 +465,7 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--dataset", required=True, help="the release's source LeRobot v3.0 dataset (read only)")
     x.add_argument("--out", required=True, help="new dataset folder to write (must not exist)")
     x.add_argument("--no-extras", action="store_true", help="only the language columns: no validity or fingerprint features")
+    x.add_argument("--where", help="only the episodes this load-time filter selects frames of, e.g. 'success and not flag(\"frozen\")' (docs/qc.md)")
     x.set_defaults(func=cmd_export)
 
     pl = sub.add_parser("plan", help="what a run will cost (frames, teacher calls, GPU-hours, bytes, VLM requests), from metadata only")

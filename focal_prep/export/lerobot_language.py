@@ -117,8 +117,9 @@ def _add_extra_columns(data_files: list[Path], reader, positions: dict[int, dict
         os.replace(tmp, path)
 
 
-def export_lerobot(release: str | Path, dataset: str | Path, out: str | Path, extras: bool = True) -> dict[str, Any]:
-    """Write ``out``: a copy of ``dataset`` with subtask rows (and the extras). Returns a summary."""
+def export_lerobot(release: str | Path, dataset: str | Path, out: str | Path, extras: bool = True, where: str | None = None) -> dict[str, Any]:
+    """Write ``out``: a copy of ``dataset`` with subtask rows (and the extras). Returns a summary.
+    ``where``: only the episodes a load-time filter selects frames of (``export/evidence.py``)."""
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     try:
         from lerobot.annotations.steerable_pipeline.reader import iter_episodes
@@ -140,9 +141,13 @@ def export_lerobot(release: str | Path, dataset: str | Path, out: str | Path, ex
     sub_idx, sub_text = reader.column("subtask_index"), reader.column("subtask_text")
     fingerprint = reader.manifest["release_fingerprint"]
 
+    from .evidence import add_episode_metadata, add_frame_features, select_subset
+
+    subset = select_subset(release, dataset, out, where, sorted(positions), repo_id=reader.manifest["source"]["repo_id"])
+    positions = subset.remap(positions)  # exported episode -> its source episode's release rows
     tmp = make_tmp_dir(out.parent, out.name)
     try:
-        shutil.copytree(dataset, tmp, dirs_exist_ok=True)
+        shutil.copytree(subset.dataset, tmp, dirs_exist_ok=True)
         for p in [tmp, *tmp.rglob("*")]:  # a read-only source stays read-only; the copy must be writable
             os.chmod(p, 0o755 if p.is_dir() else 0o644)
         records = list(iter_episodes(tmp))
@@ -167,18 +172,23 @@ def export_lerobot(release: str | Path, dataset: str | Path, out: str | Path, ex
                 raise DataError("LeRobot's StagingValidator rejected the subtask rows: " + "; ".join(report.errors), file=str(release))
             if extras:
                 _add_extra_columns(sorted({r.data_path for r in records}), reader, positions, fingerprint)
+            evidence_features = add_frame_features(sorted({r.data_path for r in records}), release, positions, subset, extras)
             LanguageColumnsWriter(drop_existing_subtask_index=False).write_all(records, staging_dir, tmp)
         info = load_info(tmp)
         features = {**info.features, **language_feature_info()}
         if extras:
             features |= {name: {"dtype": "bool", "shape": (1,), "names": None} for name in EXTRA_VALIDITY}
             features[EXTRA_FINGERPRINT] = {"dtype": "string", "shape": (1,), "names": None}
-        info.features = features
+        info.features = features | evidence_features
         write_info(info, tmp)
+        episode_columns = add_episode_metadata(tmp, release, subset) if extras else []
         commit_dir(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    finally:
+        subset.cleanup()
     return {"path": str(out), "episodes": len(records), "subtask_rows": n_rows, "column": LANGUAGE_PERSISTENT,
-            "extras": sorted([*EXTRA_VALIDITY, EXTRA_FINGERPRINT]) if extras else [], "release_fingerprint": fingerprint,
-            "validator": report.summary()}
+            "extras": sorted([*EXTRA_VALIDITY, EXTRA_FINGERPRINT, *evidence_features]) if extras else sorted(evidence_features), "release_fingerprint": fingerprint,
+            "validator": report.summary(), "where": where, "source_episodes": [subset.old_of_new[r.episode_index] for r in records],
+            "episode_metadata": episode_columns}

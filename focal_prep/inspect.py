@@ -158,6 +158,8 @@ def write_recording(cfg: RunConfig, episodes: list[int], path: Path | None, scop
                 flag = " FLAG near-full frames %s" % q["near_full_frames"] if q["near_full_frames"] else ""
                 lines.append(f"mask QA {v}/{e}: empty {q['empty_rate']:.0%}, mean area {q['mean_area']:.1%}{flag}")
                 lines += source_qa_lines(v, e, q.get("source"))  # issue 14: tracking flags
+        qc = _qc_evidence(dirs, release, epi, ep.length, views)  # issue 29: flags, idle, calibration
+        lines += qc["lines"]
         rel = {v: relevance_masks(ann, masks, v) for v in views}
         grids = {v: {} for v in views}
         for v in views:
@@ -198,6 +200,11 @@ def write_recording(cfg: RunConfig, episodes: list[int], path: Path | None, scop
                 for tname, gm in grids[v].items():
                     rec.log(f"{base}/{v}/coverage/{tname}", rr.Image(_heatmap(cover[v][tname][t], gm), color_model="RGBA"))
                     rec.log(f"{base}/grids/{v}/{tname}", rr.Tensor(cover[v][tname][t].astype(np.float32), dim_names=["row", "col"]))
+            if qc["idle"] is not None:
+                rec.log(f"{base}/idle", rr.Scalars(float(qc["idle"][t])))
+            for v, uv in qc["end_effector"].items():  # the end effector projected with the calibration (sim): it must sit on the gripper
+                if np.isfinite(uv[t]).all():
+                    rec.log(f"{base}/{v}/end_effector", rr.Points2D([uv[t]], radii=1.5, colors=[(255, 0, 255)], labels=["end effector"]))
             for b in ("geometry", "motion"):
                 for s in SCOPES:
                     key = f"{b}|valid|{s}"
@@ -223,6 +230,48 @@ def write_recording(cfg: RunConfig, episodes: list[int], path: Path | None, scop
             pass
     rec.disconnect()  # writes the file's footer
     return summary
+
+
+def _qc_evidence(dirs: dict[str, Path], release: Path | None, episode: int, length: int, views: list[str]) -> dict[str, Any]:
+    """The qc stage's evidence for one episode: text lines (flags), the idle mask and, with a
+    calibration and an end effector (simulator runs), the end effector's pixel position in each
+    view [T, 2] (NaN behind the camera). Calibration from the release when given (what it
+    stores is what is checked), else from the qc cache; the end effector from the qc cache."""
+    out: dict[str, Any] = {"lines": [], "idle": None, "end_effector": {}}
+    if "qc" not in dirs:
+        return out
+    from .qc.cameras import project
+
+    q = json.loads((dirs["qc"] / "qc.json").read_text())
+    out["lines"].append(f"qc flags: {', '.join(q['flags']) or 'none'}")
+    with np.load(dirs["qc"] / "frames.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    out["idle"] = arrays["idle"]
+    cal = q["measurements"].get("calibration")
+    if not cal or "end_effector" not in arrays:
+        return out
+    cal_views = list(cal["views"])
+    K = {v: np.asarray(cal["views"][v]["K"]) for v in cal_views}
+    poses = arrays["world_from_camera"]
+    if release is not None:
+        from .release import ReleaseReader
+
+        r = ReleaseReader(release, scopes=())
+        row = r.episode(episode)
+        if row.get("camera_calibration"):
+            rel_cal = json.loads(row["camera_calibration"])
+            K = {v: np.asarray(rel_cal["views"][v]["K"]) for v in rel_cal["views"]}
+            col = r.table["camera_extrinsics"]
+            pos = [r.position(episode, f) for f in range(length)]
+            rel_views = r.manifest["cameras"]["views"]
+            flat = np.asarray(col.take(pos).to_pylist(), np.float64).reshape(length, len(rel_views), 4, 4)
+            poses, cal_views = flat, rel_views
+    for i, v in enumerate(cal_views):
+        if v in views and v in K:
+            uv, front = project(K[v], poses[:, i], arrays["end_effector"])
+            out["end_effector"][v] = np.where(front[:, None], uv, np.nan)
+    out["lines"].append(f"calibration: {cal['source']}, end effector {cal.get('end_effector_site')} drawn in {', '.join(out['end_effector'])}")
+    return out
 
 
 def source_qa_lines(view: str, entity: str, sq: dict | None) -> list[str]:

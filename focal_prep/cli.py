@@ -278,6 +278,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
         print(f"wrote {make_faults_demo(Path(args.out), size=args.size, seed=args.seed)} (the injected faults: faults.json)")
         return 0
+    if args.kind == "scenes":
+        from .demo.replay_scenes import make_scenes_demo
+
+        cfg = make_scenes_demo(Path(args.out), episodes_per_task=args.episodes_per_task, size=args.size, seed=args.seed,
+                               frames=args.max_frames or 20, write_config=not args.data_only)
+        print(f"wrote {args.out} (run config {cfg})")
+        return 0
     from .demo.synthetic import make_synthetic_demo
 
     out = make_synthetic_demo(Path(args.out), episodes_per_task=args.episodes_per_task, size=args.size, seed=args.seed, write_config=not args.data_only)
@@ -427,10 +434,11 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--strict", action="store_true", help="exit 1 when any listed episode is flagged")
     q.set_defaults(func=cmd_qc)
 
-    d = sub.add_parser("demo", help="generate a demo dataset: robosuite (simulator, needs the sim extra) or synthetic (drawn, for tests)")
+    d = sub.add_parser("demo", help="generate a demo dataset: robosuite (simulator, needs the sim extra), scenes (plain MuJoCo, two scenes "
+                       "with raw states for the replay source, needs the replay extra), synthetic (drawn, for tests) or faults (synthetic "
+                       "with injected faults for focal-prep qc; faults.json lists them)")
     d.add_argument("out")
-    d.add_argument("--kind", choices=["robosuite", "synthetic", "faults"], default="robosuite",
-                   help="faults: the synthetic tabletop with injected faults for focal-prep qc (faults.json lists them)")
+    d.add_argument("--kind", choices=["robosuite", "scenes", "synthetic", "faults"], default="robosuite")
     d.add_argument("--max-frames", type=int, default=None, help="robosuite: stop recording an episode after this many frames")
     d.add_argument("--episodes-per-task", type=int, default=2)
     d.add_argument("--size", type=int, default=128)

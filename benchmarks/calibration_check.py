@@ -56,7 +56,7 @@ def main() -> None:
 
     from focal_prep.masks.replay import compile_model, remap_assets, resolve_search_folder
     from focal_prep.masks.replay_readers import open_reader
-    from focal_prep.qc.calibration_check import end_effector_check, render_gripper_masks
+    from focal_prep.qc.calibration_check import check_unit, render_gripper_masks
     from focal_prep.stages.qc import resolve_calibration
 
     with tempfile.TemporaryDirectory() as out:
@@ -81,9 +81,7 @@ def main() -> None:
             model = compile_model(remap_assets(raw.model_xml, folders, file=raw.file, episode=u.episode), file=raw.file, episode=u.episode)
             states = raw.states[: len(ee)]
             sizes = {v: (q["views"][v]["height"], q["views"][v]["width"]) for v in cal["views"]}
-            masks = render_gripper_masks(model, states, cal["cameras"], sizes, cal["orientations"])
-            for i, v in enumerate(cal["views"]):
-                r = end_effector_check(K[i], poses[:, i], ee, masks[v])
+            for v, r in check_unit(cfg, d, u.episode).items():
                 t = totals.setdefault(v, [0, 0, 0])
                 t[0] += r["frames"]
                 t[1] += r["in_silhouette"]

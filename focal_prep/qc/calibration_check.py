@@ -78,3 +78,39 @@ def end_effector_check(K: np.ndarray, world_from_camera: np.ndarray, end_effecto
     return {"frames": T, "in_silhouette": in_sil, "in_mask": in_mask, "in_silhouette_fraction": in_sil / T if T else None,
             "in_mask_fraction": in_mask / T if T else None, "mean_px_to_mask": float(d[np.isfinite(d)].mean()) if np.isfinite(d).any() else None,
             "max_px_to_mask": float(d.max()) if T else None, "pixels": uv}
+
+
+def unit_evidence(config: Any, unit_dir: Any, episode: int) -> dict[str, Any]:
+    """What checking one qc unit of a simulator run needs: its stored ``views``, ``K`` [V,3,3],
+    ``world_from_camera`` [T,V,4,4] and ``end_effector`` [T,3], and ``masks`` (view -> the
+    gripper's mask [T,H,W] rendered from the raw states the calibration came from). Needs the
+    replay extra (MuJoCo)."""
+    import json
+    from pathlib import Path
+
+    from ..masks.replay import compile_model, remap_assets, resolve_search_folder
+    from ..masks.replay_readers import open_reader
+    from ..stages.qc import resolve_calibration
+
+    d = Path(unit_dir)
+    q = json.loads((d / "qc.json").read_text())["measurements"]["calibration"]
+    if not q or q.get("source") != "mujoco":
+        raise ValueError(f"{d}: episode {episode} has no MuJoCo calibration")
+    with np.load(d / "frames.npz") as z:
+        K, poses, ee = z["K"], z["world_from_camera"], z["end_effector"]
+    cal = resolve_calibration(config, list(q["views"]))
+    raw = open_reader(cal["format"], cal["path"]).read(q["raw"])
+    base = config.source_path.parent if config.source_path is not None else None
+    folders = [resolve_search_folder(e, base) for e in cal["asset_paths"]]
+    model = compile_model(remap_assets(raw.model_xml, folders, file=raw.file, episode=episode), file=raw.file, episode=episode)
+    off = cal["offset"]
+    states = raw.states[off : off + len(ee)]
+    sizes = {v: (q["views"][v]["height"], q["views"][v]["width"]) for v in cal["views"]}
+    masks = render_gripper_masks(model, states, cal["cameras"], sizes, cal["orientations"], kinematics=cal["kinematics"])
+    return {"views": list(cal["views"]), "K": K, "world_from_camera": poses, "end_effector": ee, "masks": masks}
+
+
+def check_unit(config: Any, unit_dir: Any, episode: int) -> dict[str, dict[str, Any]]:
+    """view -> ``end_effector_check`` of one qc unit of a simulator run."""
+    e = unit_evidence(config, unit_dir, episode)
+    return {v: end_effector_check(e["K"][i], e["world_from_camera"][:, i], e["end_effector"], e["masks"][v]) for i, v in enumerate(e["views"])}

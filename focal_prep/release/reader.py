@@ -176,6 +176,8 @@ class ReleaseReader:
             "subtask_text": row("subtask_text"),
             "entities": row("entities"),
         }
+        if "idle" in t.column_names:  # layout @3: the qc stage's per-frame idle mask
+            out["idle"] = bool(row("idle"))
         for s in self.scopes:
             for b in BRANCH_DIMS:
                 out[f"{b}_{s}"] = self.target(b, s, i)

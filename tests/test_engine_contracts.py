@@ -75,7 +75,7 @@ def test_audit_passes_a_release_with_a_rejected_annotation(finished, tmp_path, c
     _set(cfg_path, ["stages", "geometry", "audit", "rows"], [[0, 5], [1, 3]])
     _set(cfg_path, ["stages", "motion", "audit", "rows"], [[0, 2], [1, 3]])
     report = run_plan(build_plan(load_run_config(cfg_path)), progress=False)
-    assert report.ok and ran(report) == {"annotate": 1, "pool": 1, "stats": 1, "release": 1}, ran(report)
+    assert report.ok and ran(report) == {"annotate": 1, "qc": 1, "pool": 1, "stats": 1, "release": 1}, ran(report)
     rel = release_dir(cfg_path)
     assert verify_release(rel, config=cfg_path).ok
     assert cli(["audit", str(rel), str(cfg_path)]) == 0, capsys.readouterr().out
@@ -517,13 +517,14 @@ def test_the_readme_s_invalidation_table_is_true(finished, tmp_path, monkeypatch
         cells = [c.strip() for c in line.strip("|").split("|")]
         if set(cells[0]) <= set("-: ") or cells[0] == "change":
             continue
-        rows[cells[0]] = set(re.findall(r"`(ingest|annotate|masks|geometry|motion|pool|stats|release)`", cells[1]))
+        rows[cells[0]] = set(re.findall(r"`(ingest|annotate|masks|qc|geometry|motion|pool|stats|release)`", cells[1]))
     assert len(rows) >= 8, rows
     changes = {
         "one episode's entry in the manual annotation file": lambda d: _bump_start(d / "ground_truth.json"),
         "a teacher parameter": lambda d: _set(d / "run.yaml", ["stages", "motion", "teacher", "flow_size"], 105),
         "a mask source parameter that changes no mask": lambda d: _set(d / "run.yaml", ["stages", "masks", "near_full_fraction"], 0.5),
         "`audit.rows`": lambda d: _set(d / "run.yaml", ["stages", "geometry", "audit", "rows"], [[0, 1]]),
+        "a `stages.qc` threshold (e.g. `idle.max_seconds`)": lambda d: _set(d / "run.yaml", ["stages", "qc", "idle", "max_seconds"], 1.0),
         "a library no configured backend declares (mujoco with `sim` masks)": lambda d: monkeypatch.setattr(
             "focal_prep.engine.planner.library_versions", _bumped("mujoco")),
     }

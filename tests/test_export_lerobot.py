@@ -9,6 +9,7 @@ import pytest
 
 from focal_prep.config import load_run_config
 from focal_prep.errors import ConfigError, DataError
+from focal_prep.export.evidence import IDLE
 from focal_prep.export.lerobot_language import EXTRA_FINGERPRINT, EXTRA_VALIDITY, export_lerobot, subtask_rows
 from focal_prep.hashing import sha256_file
 from focal_prep.release import ReleaseReader
@@ -73,7 +74,7 @@ def test_info_json_declares_lerobots_language_features_and_the_extras(exported):
     src_info = json.loads((exported["src"] / "meta" / "info.json").read_text())
     for k, v in language_feature_info().items():
         assert info["features"][k] == {**v, "shape": list(v["shape"])}
-    assert {k for k in info["features"]} - {k for k in src_info["features"]} == {*language_feature_info(), *EXTRA_VALIDITY, EXTRA_FINGERPRINT}
+    assert {k for k in info["features"]} - {k for k in src_info["features"]} == {*language_feature_info(), *EXTRA_VALIDITY, EXTRA_FINGERPRINT, IDLE}  # the demo has no calibration: no extrinsics
     assert {k: v for k, v in info.items() if k != "features"} == {k: v for k, v in src_info.items() if k != "features"}
 
 

@@ -72,3 +72,23 @@ def test_a_wrong_calibration_fails_the_check(evidence):
     poses[:, :3, 3] += poses[:, :3, 0] * 0.10
     bad = end_effector_check(evidence["K"][0], poses, evidence["end_effector"], evidence["masks"]["image"])
     assert bad["in_silhouette_fraction"] < 0.5 and bad["mean_px_to_mask"] > 5
+
+
+def test_inspect_draws_the_projected_end_effector_on_the_gripper(qc_unit, evidence, tmp_path):
+    """`focal-prep inspect` of a run up to qc: the end effector's point in each view, where the
+    stored calibration projects it (the check a user makes by eye)."""
+    from focal_prep.inspect import write_recording
+    from focal_prep.qc.calibration_check import silhouette
+
+    from .test_inspect import column, frames_of, read_rrd
+
+    cfg, _ = qc_unit
+    out = tmp_path / "ep.rrd"
+    write_recording(cfg, [EPISODE], out)
+    data = read_rrd(out)
+    for v in evidence["views"]:
+        ent = data[f"/episode_{EPISODE}/{v}/end_effector"]
+        pts, frames = column(ent, "Points2D:positions"), frames_of(ent)
+        assert sorted(frames) == list(range(64))
+        on = [silhouette(evidence["masks"][v][f])[int(round(p[0][1])), int(round(p[0][0]))] for f, p in zip(frames, pts)]
+        assert np.mean(on) >= 0.95, (v, np.mean(on))

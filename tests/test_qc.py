@@ -152,3 +152,32 @@ def test_verify_checks_the_quality_columns(demo_release, tmp_path):
     _rewrite(b, "episodes.parquet", edit)
     f = failed(verify_release(b))
     assert any(x.startswith("episodes.parquet: quality columns") and "episode 1: columns ['idle_fraction']" in x for x in f), f
+
+
+def test_a_converted_recording_is_calibrated_from_its_camera_info_and_static_transform(tmp_path, capsys):
+    """`convert mcap` with `cameras.<view>.extrinsics` -> meta/camera_info.json -> the qc stage's
+    calibration (K from CameraInfo, the static pose on every frame) and timing of the true clock."""
+    import yaml
+
+    from focal_prep.config import load_mcap_config
+    from focal_prep.convert.mcap import convert_mcap
+
+    from .mcap_writers import K, write_ros2
+    from .test_mcap import config
+
+    rec = write_ros2(tmp_path / "rec" / "ep_a.mcap")
+    pose = {"frame": "base", "translation": [0.5, 0.0, 1.0], "rotation_xyzw": [0.0, 0.0, 0.0, 1.0]}
+    cams = {"image": {"topic": "/camera/image/compressed", "info_topic": "/camera/camera_info", "extrinsics": pose}}
+    convert_mcap(load_mcap_config(config(tmp_path, rec.parent, cameras=cams)))
+    run = tmp_path / "run.yaml"
+    run.write_text(yaml.safe_dump({"dataset": {"root": "lerobot"}, "views": {"geometry": ["image"], "motion": "image"},
+                                   "horizon": 2, "clip_frames": 2, "output_root": "out"}))
+    assert main(["run", str(run), "--stage", "qc", "--quiet"]) == 0
+    (e,) = _json_out(capsys, ["qc", str(run), "--json"])["episodes"]
+    cal = e["qc"]["measurements"]["calibration"]
+    assert cal["source"] == "camera-info" and cal["frame"] == "base"
+    v = cal["views"]["image"]
+    assert np.asarray(v["K"]).reshape(-1).tolist() == K and v["camera"] == "/camera/camera_info" and v["moving"] is False
+    assert np.allclose(v["world_from_camera"], [[1, 0, 0, 0.5], [0, 1, 0, 0], [0, 0, 1, 1.0], [0, 0, 0, 1]])
+    tm = e["qc"]["measurements"]["timing"]
+    assert tm["steps"] == e["length"] - 1 and 0 < e["jitter_s"] < 0.01 and e["qc_flags"] == []  # the writer's 4 ms jitter, measured on acquisition_time

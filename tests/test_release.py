@@ -242,6 +242,7 @@ def test_fingerprints_checked_against_config(demo_release, demo_src, tmp_path):
     fresh = copy_demo(demo_src, tmp_path / "fresh")
     f = failed(verify_release(rel, config=fresh))
     assert any(x.startswith("stage fingerprints match the config and dataset: cannot be checked for: annotate") and "run `focal-prep run`" in x for x in f), f
+    assert verify_release(rel, config=cfg_path).ok  # the config that built it, with its cache
 
 
 def test_numpy_reader(demo_release):

@@ -197,7 +197,7 @@ def test_release_immutability_holds_for_root_too(demo_copy):
     assert run_plan(build_plan(load_run_config(cfg_path)), progress=False).ok
     rel = release_dir(cfg_path)
     before = tree_bytes(rel)
-    edited = with_root(cfg_path, "out", horizon=8)  # same output root and release version, other content
+    edited = with_root(cfg_path, "out", horizon=12)  # same output root and release version, other content
     report = run_plan(build_plan(load_run_config(edited)), progress=False)
     assert not report.ok and "releases are immutable" in report.failures[0].message
     assert tree_bytes(rel) == before

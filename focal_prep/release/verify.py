@@ -425,7 +425,7 @@ def _check_fingerprints(rep: VerifyReport, man: dict[str, Any], config_path: Pat
             unknown.append(stage)
             continue
         if plan.spec(stage).unit == "episode":
-            now = {"episodes_column": fingerprint_column(stage), "digest": episode_fingerprints_digest(sorted((u.episode, u.fingerprint) for u in units))}
+            now = {"episodes_column": fingerprint_column(stage), "digest": episode_fingerprints_digest(sorted((u.episode, u.fingerprint) for u in units if u.fingerprint))}  # as the release records them: an episode excluded upstream has no unit
         else:
             now = units[0].fingerprint if units else None
         if now != fps:

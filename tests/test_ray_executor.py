@@ -53,7 +53,7 @@ def test_whole_dag_on_ray_gives_the_local_release(ray_cluster, demo_release, dem
     out = cfg.path(cfg.output_root)
     ray_files, local_files = files_under(out / "releases" / "synthetic-demo" / "1"), files_under(local_release)
     assert sorted(ray_files) == sorted(local_files) and len(ray_files) > 5
-    assert [k for k in ray_files if ray_files[k] != local_files[k]] == []
+    assert [k for k in ray_files if ray_files[k] != local_files[k]] == [], sorted(ray_files)
     # one log per unit, each with its attempt header
     plan = build_plan(cfg)
     for stage in plan.selected:
@@ -148,11 +148,11 @@ def test_geometry_and_motion_run_at_the_same_time_on_ray(ray_cluster, demo_copy)
     from .test_streaming import TIMED
 
     cfg = load_run_config(demo_copy())
-    assert run_plan(build_plan(cfg, until="masks"), progress=False).ok
+    assert run_plan(build_plan(cfg, until="qc"), progress=False).ok
     plan = build_plan(cfg, until="pool")
     small = Resources(cpus=0.5, gpus=1, memory_gb=0.5)
     plan.specs = [s.model_copy(update={"impl": TIMED[s.name], "resources": small if s.name != "pool" else s.resources}) if s.name in TIMED else s for s in plan.specs]
     report = run_plan(plan, RayExecutor(max_retries=0), progress=False)
     assert report.ok, report.describe()
-    saw = {(r.stage, r.episode): r.summary["saw"] for r in report.results}
+    saw = {(r.stage, r.episode): r.summary["saw"] for r in report.results if r.stage in TIMED}
     assert saw[("geometry", 0)] is True and saw[("motion", 1)] is True, saw

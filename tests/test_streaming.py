@@ -18,7 +18,7 @@ def _timed_plan(cfg):
 
 def test_geometry_and_motion_overlap_and_pool_starts_before_the_stage_ends(demo_copy):
     cfg = load_run_config(demo_copy())
-    assert run_plan(build_plan(cfg, until="masks"), progress=False).ok
+    assert run_plan(build_plan(cfg, until="qc"), progress=False).ok
     report = run_plan(_timed_plan(cfg), LocalProcessExecutor(2), progress=False)
     assert report.ok, report.describe()
     saw = {(r.stage, r.episode): r.summary["saw"] for r in report.results}

@@ -1,22 +1,23 @@
 """Batched frame decoding: a whole episode per call (PyAV for video, Pillow for embedded PNG).
 
 Decoding item by item reopens the video for every frame (seconds per episode); one forward
-pass over the episode's time range takes milliseconds.
+pass over the episode's time range takes milliseconds. PyAV and Pillow are imported by the
+calls that decode (planning imports this module and needs neither while hashes are cached).
 """
 
 from __future__ import annotations
 
 import io
 
-import av
 import numpy as np
-from PIL import Image
 
 from ..errors import DataError
 
 
 def decode_video(path: str, start_s: float, length: int, fps: float, tolerance_s: float, *, episode: int | None = None) -> np.ndarray:
     """Frames ``start_s + i/fps`` for i in 0..length-1, uint8 [length, H, W, 3]."""
+    import av
+
     out: list[np.ndarray | None] = [None] * length
     end_s = start_s + (length - 1) / fps
     try:
@@ -58,6 +59,8 @@ def packet_digests(path: str, ranges: list[tuple[float, float]]) -> list[str]:
     order = sorted(range(len(ranges)), key=lambda i: ranges[i][0])
     starts = [ranges[i][0] for i in order]
     import bisect
+
+    import av
 
     try:
         with av.open(path) as container:
@@ -113,6 +116,8 @@ def decode_video_torchcodec(path: str, start_s: float, length: int, fps: float, 
 
 def decode_embedded_images(cells: list, *, file: str, episode: int, field: str) -> np.ndarray:
     """Images stored in parquet as {bytes, path} structs (HF datasets' Image feature) or raw bytes."""
+    from PIL import Image
+
     frames = []
     for i, cell in enumerate(cells):
         data = cell.get("bytes") if isinstance(cell, dict) else cell

@@ -1,4 +1,4 @@
-"""Read-only access to local LeRobot datasets: v3.0 (through lerobot), v2.1 and v2.0.
+"""Read-only access to local LeRobot datasets: v3.0, v2.1 and v2.0.
 
 ``DatasetSource.episodes()`` builds the episode index (length, fps, task text, cameras and
 image sizes, a content fingerprint per episode). ``DatasetSource.frames()`` decodes one
@@ -6,7 +6,9 @@ camera of one whole episode in a single batched pass. The dataset folder is neve
 
 Layouts:
 - v3.0: many episodes per ``data/chunk-*/file-*.parquet`` and per video file; episode
-  metadata in ``meta/episodes/``; read with ``lerobot.datasets.LeRobotDatasetMetadata``.
+  metadata in ``meta/episodes/`` (parquet, read with pyarrow as
+  ``lerobot.datasets.LeRobotDatasetMetadata`` reads it: indexing a dataset imports neither
+  lerobot nor torch).
 - v2.1: one parquet and one mp4 per camera per episode, ``meta/episodes.jsonl``.
 - v2.0 (openpi's LIBERO): one parquet per episode with images embedded as PNG bytes.
 """
@@ -15,7 +17,6 @@ from __future__ import annotations
 
 import io
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -90,18 +91,6 @@ def _detect_version(root: Path) -> str:
         if not isinstance(info.get(key), kind) or isinstance(info.get(key), bool):
             raise DataError("missing or not a " + ("number" if key == "fps" else "mapping"), file=str(info_path), field=key)
     return version
-
-
-def _unreadable_parquet(meta: Path) -> tuple[Path, str] | None:
-    """The first metadata parquet file that pyarrow cannot open, and why (to name it)."""
-    import pyarrow.parquet as pq
-
-    for p in sorted(meta.rglob("*.parquet")):
-        try:
-            pq.read_metadata(p)
-        except Exception as e:  # pyarrow raises ArrowInvalid, OSError, ...
-            return p, f"{type(e).__name__}: {e}"
-    return None
 
 
 def open_source(root: str | Path, fmt: str = "auto", tolerance_s: float = 1e-3, repo_id: str = "local/dataset", video_backend: str = "pyav",
@@ -222,38 +211,32 @@ class DatasetSource:
         return sorted(out, key=lambda e: e.episode_index)
 
     def _episodes_v3(self) -> list[EpisodeInfo]:
-        os.environ.setdefault("HF_HUB_OFFLINE", "1")
-        from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
-
-        try:
-            meta = LeRobotDatasetMetadata(self.repo_id, root=self.root)
-        except Exception as e:  # lerobot raises many kinds; say which dataset (and file) failed
-            bad = _unreadable_parquet(self.root / "meta")
-            if bad is not None:
-                raise DataError(f"not a readable parquet file: {bad[1]}", file=str(bad[0])) from None
-            raise DataError(f"lerobot could not read the metadata: {type(e).__name__}: {e}", file=str(self.root / "meta")) from None
+        rows = self._v3_episode_rows()
         cams = self._cameras()
-        rows = meta.episodes.to_list() if hasattr(meta.episodes, "to_list") else list(meta.episodes)
         non_image = [c for c in self.features if self.features[c].get("dtype") not in ("video", "image")]
         embedded = [k for k, c in cams.items() if c.storage != "video"]
+        data_files = {int(r["episode_index"]): self.root / self._v3_path("data_path", r, "data") for r in rows}
+        video_files = {(int(r["episode_index"]), k): self.root / self._v3_path("video_path", r, f"videos/{k}", video_key=k)
+                       for r in rows for k, c in cams.items() if c.storage == "video"}
         # one pass per data file: each episode's rows (and embedded images) hashed on their own
         row_digests: dict[int, list[str]] = {}
         by_file: dict[str, list[int]] = {}
-        for rec in rows:
-            ep = int(rec["episode_index"])
-            data_file = self.root / meta.get_data_file_path(ep)
+        for ep, data_file in data_files.items():
             if not data_file.exists():
                 raise DataError("episode data file is missing", file=str(data_file), episode=ep)
             by_file.setdefault(str(data_file), []).append(ep)
-        for path, eps in by_file.items():
-            row_digests |= self._episode_row_digests(Path(path), eps, non_image, embedded)
+        for path, eps in by_file.items():  # cached like file hashes: a warm plan reads no data file
+            what = "rows:" + sha256_json([sorted(eps), non_image, embedded])
+            pairs = self._hash.derived(Path(path), what, lambda path=path, eps=eps: sorted(
+                [ep, d] for ep, d in self._episode_row_digests(Path(path), eps, non_image, embedded).items()))
+            row_digests |= {int(ep): list(d) for ep, d in pairs}
         # one demux per video file: each episode's packets hashed on their own
         video_ranges: dict[str, list[tuple[int, str, float, float]]] = {}
         for rec in rows:
             ep = int(rec["episode_index"])
             for k, cam in cams.items():
                 if cam.storage == "video":
-                    vp = self.root / meta.get_video_file_path(ep, k)
+                    vp = video_files[(ep, k)]
                     if not vp.exists():
                         raise DataError("episode video is missing", file=str(vp), episode=ep, field=k)
                     video_ranges.setdefault(str(vp), []).append((ep, k, float(rec[f"videos/{k}/from_timestamp"]), float(rec[f"videos/{k}/to_timestamp"])))
@@ -266,14 +249,12 @@ class DatasetSource:
         out = []
         for rec in rows:
             ep = int(rec["episode_index"])
-            data_file = self.root / meta.get_data_file_path(ep)
             parts: list[str] = list(row_digests[ep])
             videos = {}
             for k, cam in cams.items():
                 if cam.storage == "video":
-                    vp = self.root / meta.get_video_file_path(ep, k)
                     f, t = float(rec[f"videos/{k}/from_timestamp"]), float(rec[f"videos/{k}/to_timestamp"])
-                    videos[k] = (str(vp), f, t)
+                    videos[k] = (str(video_files[(ep, k)]), f, t)
                     parts.append(f"{k}:{video_digests[(ep, k)]}:{t - f:.6f}")
             tasks = rec.get("tasks") or []
             out.append(
@@ -285,16 +266,75 @@ class DatasetSource:
                     global_from=int(rec["dataset_from_index"]),
                     cameras=cams,
                     fingerprint=sha256_json({"version": self.version, "parts": parts}),
-                    data_file=str(data_file),
+                    data_file=str(data_files[ep]),
                     video_files=videos,
                 )
             )
         return sorted(out, key=lambda e: e.episode_index)
 
+    def _v3_episode_rows(self) -> list[dict[str, Any]]:
+        """The per-episode rows of ``meta/episodes/chunk-*/file-*.parquet`` (the columns that
+        locate an episode's data and videos; never the ``stats/*`` ones), read with pyarrow.
+
+        This is the metadata ``lerobot.datasets.LeRobotDatasetMetadata`` loads, read without
+        importing lerobot (and through it torch): planning, ``status`` and ``--dry-run`` stay
+        light. ``meta/tasks.parquet`` is opened too, so that a damaged one is named here."""
+        meta = self.root / "meta"
+        tasks = meta / "tasks.parquet"
+        for p in (tasks,):
+            try:
+                pq.read_metadata(p)
+            except FileNotFoundError:
+                raise DataError("missing metadata file", file=str(p)) from None
+            except Exception as e:  # pyarrow raises ArrowInvalid, OSError, ...
+                raise DataError(f"not a readable parquet file: {type(e).__name__}: {e}", file=str(p)) from None
+        paths = sorted((meta / "episodes").glob("*/*.parquet"))
+        if not paths:
+            raise DataError("no episode metadata (meta/episodes/chunk-*/file-*.parquet)", file=str(meta / "episodes"))
+        video_keys = [k for k, f in self.features.items() if f.get("dtype") == "video"]
+        want = ["episode_index", "tasks", "length", "dataset_from_index", "data/chunk_index", "data/file_index",
+                *[f"videos/{k}/{c}" for k in video_keys for c in ("chunk_index", "file_index", "from_timestamp", "to_timestamp")]]
+        rows: list[dict[str, Any]] = []
+        for p in paths:
+            try:
+                names = pq.read_schema(p).names
+                missing = [c for c in want if c not in names and c != "tasks"]
+                if missing:
+                    raise DataError(f"episode metadata lacks columns {missing}", file=str(p), field=missing[0])
+                rows += pq.ParquetFile(p).read(columns=[c for c in want if c in names]).to_pylist()  # not read_table: that imports pandas
+            except DataError:
+                raise
+            except Exception as e:  # pyarrow raises ArrowInvalid, OSError, ...
+                raise DataError(f"not a readable parquet file: {type(e).__name__}: {e}", file=str(p)) from None
+        seen: set[int] = set()
+        for r in rows:
+            ep = r["episode_index"]
+            if ep is None or r["length"] is None or r["dataset_from_index"] is None:
+                raise DataError("episode metadata row with an empty episode_index, length or dataset_from_index", file=str(meta / "episodes"), episode=ep)
+            if ep in seen:
+                raise DataError("episode listed twice in the episode metadata", file=str(meta / "episodes"), episode=int(ep))
+            seen.add(ep)
+        return rows
+
+    def _v3_path(self, template: str, rec: dict[str, Any], prefix: str, **extra: Any) -> str:
+        """An episode's data or video file, from info.json's path template and its chunk and
+        file indices (as ``LeRobotDatasetMetadata.get_data_file_path`` builds it)."""
+        fmt = self.info.get(template)
+        if not isinstance(fmt, str):
+            raise DataError(f"info.json has no {template}", file=str(self.root / "meta/info.json"), field=template)
+        chunk, file = rec.get(f"{prefix}/chunk_index"), rec.get(f"{prefix}/file_index")
+        if chunk is None or file is None:
+            raise DataError(f"no {prefix}/chunk_index or file_index for this episode", file=str(self.root / "meta/episodes"),
+                            episode=int(rec["episode_index"]), field=f"{prefix}/chunk_index")
+        try:
+            return fmt.format(chunk_index=int(chunk), file_index=int(file), **extra)
+        except (KeyError, IndexError, ValueError) as e:
+            raise DataError(f"info.json's {template} {fmt!r} cannot be filled ({type(e).__name__}: {e})", file=str(self.root / "meta/info.json"), field=template) from None
+
     def _episode_row_digests(self, data_file: Path, eps: list[int], non_image: list[str], embedded: list[str]) -> dict[int, list[str]]:
         """Per episode of one data file: the hash of its rows (and of each embedded camera)."""
         try:
-            tbl = pq.read_table(data_file, columns=list(dict.fromkeys([*non_image, *embedded, "episode_index"])))
+            tbl = pq.ParquetFile(data_file).read(columns=list(dict.fromkeys([*non_image, *embedded, "episode_index"])))
         except (pa.ArrowException, OSError) as e:
             raise DataError(f"unreadable parquet: {e}", file=str(data_file)) from None
         ep_col = tbl["episode_index"].to_numpy()

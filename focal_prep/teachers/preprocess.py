@@ -4,9 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
-from PIL import Image
 
 from ..math.coverage import GridMap, track4world_grid_map, vggt_grid_map
 
@@ -27,6 +25,8 @@ class VGGTPreprocess:
         g = self.grid_map(*image.shape[:2])
         new_h = round(image.shape[0] * g.rows.scale)
         new_w = round(image.shape[1] * g.cols.scale)
+        from PIL import Image  # here, not at import: planning reads grids and identities only
+
         img = np.asarray(Image.fromarray(image).resize((new_w, new_h), Image.Resampling.BICUBIC), dtype=np.float32) / 255.0
         if self.mode == "crop":
             top = int(-g.rows.offset)
@@ -53,6 +53,8 @@ class Track4WorldPreprocess:
 
     def apply(self, image: np.ndarray) -> np.ndarray:
         """uint8 [H, W, 3] -> uint8 [630, 630, 3] (the internal input, before normalisation)."""
+        import cv2
+
         img = cv2.resize(image, (self.resize, self.resize), interpolation=cv2.INTER_LINEAR)
         return cv2.resize(img, (self.internal, self.internal), interpolation=cv2.INTER_LINEAR)
 

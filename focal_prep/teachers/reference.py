@@ -10,7 +10,6 @@ from __future__ import annotations
 
 from typing import Any
 
-import cv2
 import numpy as np
 
 from ..hashing import sha256_bytes
@@ -61,6 +60,8 @@ class PatchStatsGeometryTeacher:
         p = self.pre.patch
         h, w = img.shape[:2]
         rows, cols = h // p, w // p
+        import cv2  # imported where the teacher computes, so that planning (its identity) stays light
+
         area = cv2.INTER_AREA  # exact block means: the image is a whole number of patches
         sub = cv2.resize(img, (2 * cols, 2 * rows), interpolation=area)  # 7x7 sub-blocks
         sub = sub.reshape(rows, 2, cols, 2, 3).transpose(0, 2, 1, 3, 4).reshape(rows, cols, 12)
@@ -145,6 +146,8 @@ class DISFlowMotionTeacher:
         return [self.pre.apply(f) for f in clip]
 
     def forward(self, frames: list[np.ndarray]) -> np.ndarray:
+        import cv2
+
         cv2.setNumThreads(1)  # bit-identical results regardless of the machine's core count
         n = self.pre.internal // self.pre.patch
         small = [cv2.cvtColor(cv2.resize(f, (self.flow_size, self.flow_size), interpolation=cv2.INTER_AREA), cv2.COLOR_RGB2GRAY) for f in frames]

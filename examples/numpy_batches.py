@@ -9,7 +9,8 @@
 
 Shuffling is a permutation seeded by ``(seed, epoch)``: the same seed and epoch give the same
 batches on every host. Within a batch rows are read in release order (memory-map friendly)
-and put back in the shuffled order.
+in one ``reader.batch`` call (one fancy index per shard, not one read per row) and put back
+in the shuffled order.
 
     python examples/numpy_batches.py RELEASE_DIR
 """
@@ -37,6 +38,12 @@ def numpy_batches(reader, batch_size: int, shuffle: bool = True, seed: int = 0, 
     for b0 in range(0, stop, batch_size):
         idx = order[b0:b0 + batch_size]
         ranks = np.argsort(idx, kind="stable")
+        if hasattr(reader, "batch"):  # focal_prep's ReleaseReader: the whole batch in one read, in release order
+            got = reader.batch(idx[ranks])
+            back = np.empty_like(ranks)
+            back[ranks] = np.arange(len(ranks))
+            yield {k: v[back] for k, v in got.items() if k != "entities"}
+            continue
         rows: list[dict[str, Any]] = [None] * len(idx)  # type: ignore[list-item]
         for r in ranks:  # read in release order
             rows[r] = reader[int(idx[r])]

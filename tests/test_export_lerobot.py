@@ -45,7 +45,7 @@ def test_lerobot_dataset_reads_the_subtasks_back(exported):
     ds = LeRobotDataset(exported["cfg"].dataset.repo_id, root=out, video_backend="pyav")
     assert LANGUAGE_PERSISTENT in ds.meta.features and ds.meta.has_language_columns
     assert len(ds) == len(reader)
-    sub, text, frame = reader.column("subtask_index"), reader.column("subtask_text"), reader.column("frame_index")
+    sub, text, frame = reader.column("subtask_index"), reader.column("subtask_text").to_pylist(), reader.column("frame_index")
     geo, mot = reader.column("geometry_valid_subtask"), reader.column("motion_valid_subtask")
     boundaries = [i for i in range(len(reader)) if frame[i] == 0 or sub[i] != sub[i - 1]]
     checked = sorted(set(boundaries) | {max(b - 1, 0) for b in boundaries})  # each boundary and the frame before it

@@ -31,6 +31,8 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from ..atomic import commit_dir, make_tmp_dir
 from ..errors import ConfigError, DataError
 
@@ -43,25 +45,68 @@ EXTRA_VALIDITY = {
 EXTRA_FINGERPRINT = f"{EXTRA_PREFIX}release_fingerprint"
 
 
-def subtask_rows(frame_timestamps: list[float], subtask_index: list[int], subtask_text: list[str]) -> list[dict[str, Any]]:
+def subtask_rows(frame_timestamps, subtask_index, subtask_text) -> list[dict[str, Any]]:
     """Persistent ``subtask`` rows of one episode: one per frame where ``subtask_index``
     changes (frame 0 included), stamped with that frame's source timestamp. An episode with
-    no subtask (index -1, an excluded episode) gets no row."""
-    rows: list[dict[str, Any]] = []
-    prev = None
-    for ts, idx, text in zip(frame_timestamps, subtask_index, subtask_text):
-        if idx != prev and idx >= 0:
-            rows.append({"role": "assistant", "content": text, "style": "subtask", "timestamp": float(ts), "camera": None, "tool_calls": None})
-        prev = idx
-    return rows
+    no subtask (index -1, an excluded episode) gets no row. ``subtask_text`` is a sequence
+    or a pyarrow array; only the boundary frames' texts become Python objects."""
+    idx = np.asarray(subtask_index, dtype=np.int64).reshape(-1)
+    if not idx.size:
+        return []
+    change = np.concatenate([[True], idx[1:] != idx[:-1]]) & (idx >= 0)
+    at = np.nonzero(change)[0]
+    if hasattr(subtask_text, "take"):  # Arrow: take the boundary rows only
+        import pyarrow as pa
+
+        texts = subtask_text.take(pa.array(at, pa.int64())).to_pylist()
+    else:
+        texts = [subtask_text[int(j)] for j in at]
+    return [{"role": "assistant", "content": text, "style": "subtask", "timestamp": float(frame_timestamps[int(j)]), "camera": None, "tool_calls": None}
+            for j, text in zip(at, texts)]
 
 
-def _release_by_episode(reader) -> dict[int, dict[int, int]]:
-    """episode -> frame -> release row position."""
-    out: dict[int, dict[int, int]] = {}
-    for i, (e, f) in enumerate(zip(reader.column("episode_index"), reader.column("frame_index"))):
-        out.setdefault(int(e), {})[int(f)] = i
-    return out
+class ReleaseRows:
+    """Where each episode's rows are in a release that verifies (rows in (episode, frame)
+    order, one per frame: row = episode start + frame), from episodes.parquet; and the
+    release's subtask columns, episode by episode, read row group by row group."""
+
+    def __init__(self, release: Path) -> None:
+        import pyarrow.parquet as pq
+
+        from ..release.layout import EPISODES, ROWS
+
+        self.rows_path = release / ROWS
+        eps = pq.read_table(release / EPISODES, columns=["episode_index", "length"])
+        self.episode = eps["episode_index"].to_numpy().astype(np.int64)
+        self.length = eps["length"].to_numpy().astype(np.int64)
+        self.start = np.cumsum(self.length) - self.length
+
+    def positions(self, episodes: np.ndarray, frames: np.ndarray) -> np.ndarray:
+        """Release row of each (episode, frame); -1 where the release has none."""
+        e, f = np.asarray(episodes, np.int64), np.asarray(frames, np.int64)
+        k = np.clip(np.searchsorted(self.episode, e), 0, max(len(self.episode) - 1, 0))
+        known = (self.episode[k] == e) & (f >= 0) & (f < self.length[k]) if len(self.episode) else np.zeros(len(e), bool)
+        return np.where(known, self.start[k] + f, -1)
+
+    def by_episode(self):
+        """(episode, subtask_index [T] NumPy, subtask_text [T] Arrow) per episode, in order."""
+        import pyarrow.parquet as pq
+
+        pf = pq.ParquetFile(self.rows_path)
+        for g in range(pf.num_row_groups):
+            t = pf.read_row_group(g, columns=["episode_index", "subtask_index", "subtask_text"])
+            ep = t["episode_index"].to_numpy()
+            sub = t["subtask_index"].to_numpy()
+            text = t["subtask_text"].combine_chunks()
+            cut = np.concatenate([[0], np.nonzero(np.diff(ep))[0] + 1, [len(ep)]])
+            for a, b in zip(cut[:-1], cut[1:]):
+                if b > a:
+                    yield int(ep[a]), sub[a:b], text.slice(int(a), int(b - a))
+
+    def column(self, name: str) -> np.ndarray:
+        import pyarrow.parquet as pq
+
+        return pq.read_table(self.rows_path, columns=[name])[name].to_numpy()
 
 
 def _check_release_verifies(release: Path) -> None:
@@ -76,7 +121,35 @@ def _check_release_verifies(release: Path) -> None:
         raise DataError(f"the release does not verify, so it is not exported ({detail}); run `focal-prep verify {release}`", file=str(release))
 
 
-def _check_inputs(release: Path, dataset: Path, out: Path, reader) -> None:
+def _stage_subtasks(records: list, rows: ReleaseRows, staging_dir: Path, staging_cls) -> int:
+    """Stage each dataset episode's subtask rows, walking the release's row groups in episode
+    order beside LeRobot's episode records. Returns the number of subtask rows."""
+    by_ep = {int(r.episode_index): r for r in records}
+    done: set[int] = set()
+    n_rows = 0
+    for ep, sub, text in rows.by_episode():
+        rec = by_ep.get(ep)
+        if rec is None:  # an episode of the release that the dataset copy does not hold
+            continue
+        frames = np.asarray(rec.frame_indices, np.int64)
+        bad = (frames < 0) | (frames >= len(sub))
+        if len(frames) != len(sub) or bad.any() or len(np.unique(frames)) != len(frames):
+            first = int(frames[np.argmax(bad)]) if bad.any() else None
+            raise DataError(f"the release has {len(sub)} rows for this episode, the dataset {len(frames)} frames"
+                            + (f" (first frame without a row: {first})" if first is not None else ""), file=str(rec.data_path), episode=ep)
+        import pyarrow as pa
+
+        staged = subtask_rows(rec.frame_timestamps, sub[frames], text.take(pa.array(frames)))
+        staging_cls(staging_dir, ep).write("plan", staged)
+        n_rows += len(staged)
+        done.add(ep)
+    missing = sorted(set(by_ep) - done)
+    if missing:
+        raise DataError("the release has no rows for this episode of the dataset", file=str(by_ep[missing[0]].data_path), episode=missing[0])
+    return n_rows
+
+
+def _check_inputs(release: Path, dataset: Path, out: Path, manifest: dict) -> None:
     from ..hashing import sha256_file
 
     info_path = dataset / "meta" / "info.json"
@@ -86,7 +159,7 @@ def _check_inputs(release: Path, dataset: Path, out: Path, reader) -> None:
     if info.get("codebase_version") != "v3.0":
         raise DataError(f"export needs a LeRobot v3.0 dataset (LeRobot 0.6 reads no other); this one is {info.get('codebase_version')!r}",
                         file=str(info_path), field="codebase_version")
-    src = reader.manifest.get("source", {})
+    src = manifest.get("source", {})
     want = src.get("info_json_sha256")
     if want is not None and sha256_file(info_path) != want:
         raise DataError(f"this dataset is not the release's source (meta/info.json SHA-256 differs from the release's {want[:12]}; "
@@ -97,21 +170,25 @@ def _check_inputs(release: Path, dataset: Path, out: Path, reader) -> None:
         raise ConfigError(f"{out}: the export must not be inside the source dataset {dataset}")
 
 
-def _add_extra_columns(data_files: list[Path], reader, positions: dict[int, dict[int, int]], fingerprint: str) -> None:
+def _add_extra_columns(data_files: list[Path], rows: ReleaseRows, fingerprint: str) -> None:
     """Append the extra per-frame columns to each data file of the copy (one row group per
-    episode, as LeRobot writes them)."""
+    episode, as LeRobot writes them): the release's validity gathered by position with NumPy,
+    appended as Arrow arrays (no Python object per row)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
     from lerobot.datasets.io_utils import write_table_one_row_group_per_episode
 
-    cols = {name: reader.column(col) for name, col in EXTRA_VALIDITY.items()}
+    cols = {name: rows.column(col).astype(bool) for name, col in EXTRA_VALIDITY.items()}
     for path in data_files:
         t = pq.read_table(path)
-        eps, frames = t["episode_index"].to_pylist(), t["frame_index"].to_pylist()
-        pos = [positions[int(e)][int(f)] for e, f in zip(eps, frames)]
+        pos = rows.positions(t["episode_index"].to_numpy(), t["frame_index"].to_numpy())
+        if (pos < 0).any():
+            j = int(np.argmax(pos < 0))
+            raise DataError("the release has no row for this frame of the dataset", file=str(path),
+                            episode=int(t["episode_index"][j].as_py()), frame=int(t["frame_index"][j].as_py()))
         for name, col in cols.items():
-            t = t.append_column(name, pa.array([bool(col[i]) for i in pos], type=pa.bool_()))
-        t = t.append_column(EXTRA_FINGERPRINT, pa.array([fingerprint] * t.num_rows, type=pa.string()))
+            t = t.append_column(name, pa.array(col[pos], type=pa.bool_()))
+        t = t.append_column(EXTRA_FINGERPRINT, pa.repeat(pa.scalar(fingerprint, pa.string()), t.num_rows))
         tmp = path.with_suffix(".parquet.tmp")
         write_table_one_row_group_per_episode(t, tmp)
         os.replace(tmp, path)
@@ -130,15 +207,12 @@ def export_lerobot(release: str | Path, dataset: str | Path, out: str | Path, ex
     except ImportError as e:
         raise ConfigError(f"export lerobot needs lerobot 0.6 with its language columns ({e}); pip install 'lerobot>=0.6'") from None
 
-    from ..release import ReleaseReader
-
     release, dataset, out = Path(release), Path(dataset), Path(out)
     _check_release_verifies(release)
-    reader = ReleaseReader(release, scopes=())
-    _check_inputs(release, dataset, out, reader)
-    positions = _release_by_episode(reader)
-    sub_idx, sub_text = reader.column("subtask_index"), reader.column("subtask_text")
-    fingerprint = reader.manifest["release_fingerprint"]
+    manifest = json.loads((release / "manifest.json").read_text())
+    _check_inputs(release, dataset, out, manifest)
+    rows = ReleaseRows(release)
+    fingerprint = manifest["release_fingerprint"]
 
     tmp = make_tmp_dir(out.parent, out.name)
     try:
@@ -148,25 +222,12 @@ def export_lerobot(release: str | Path, dataset: str | Path, out: str | Path, ex
         records = list(iter_episodes(tmp))
         with tempfile.TemporaryDirectory(prefix=".staging-", dir=out.parent) as staging:
             staging_dir = Path(staging)
-            n_rows = 0
-            for rec in records:
-                ep = rec.episode_index
-                frames = positions.get(ep)
-                if frames is None:
-                    raise DataError("the release has no rows for this episode of the dataset", file=str(rec.data_path), episode=ep)
-                missing = [f for f in rec.frame_indices if f not in frames]
-                if missing or len(frames) != len(rec.frame_indices):
-                    raise DataError(f"the release has {len(frames)} rows for this episode, the dataset {len(rec.frame_indices)} frames"
-                                    + (f" (first frame without a row: {missing[0]})" if missing else ""), file=str(rec.data_path), episode=ep)
-                pos = [frames[f] for f in rec.frame_indices]
-                rows = subtask_rows(list(rec.frame_timestamps), [sub_idx[i] for i in pos], [sub_text[i] for i in pos])
-                EpisodeStaging(staging_dir, ep).write("plan", rows)
-                n_rows += len(rows)
+            n_rows = _stage_subtasks(records, rows, staging_dir, EpisodeStaging)
             report = StagingValidator().validate(records, staging_dir)
             if not report.ok:
                 raise DataError("LeRobot's StagingValidator rejected the subtask rows: " + "; ".join(report.errors), file=str(release))
             if extras:
-                _add_extra_columns(sorted({r.data_path for r in records}), reader, positions, fingerprint)
+                _add_extra_columns(sorted({r.data_path for r in records}), rows, fingerprint)
             LanguageColumnsWriter(drop_existing_subtask_index=False).write_all(records, staging_dir, tmp)
         info = load_info(tmp)
         features = {**info.features, **language_feature_info()}

@@ -9,6 +9,7 @@ Needs only numpy and pyarrow: a trainer can also read a release without focal-pr
 from __future__ import annotations
 
 import json
+from bisect import bisect_right
 from pathlib import Path
 from typing import Any
 
@@ -23,11 +24,87 @@ def _release_dir(path: str | Path) -> Path:
     return p.parent if p.name == MANIFEST else p
 
 
+class _Rows:
+    """The per-row fields of rows.parquet as NumPy arrays, built once per process: keys in the
+    narrowest integer type that holds them, validity as bool, subtask text and entities
+    through a dictionary (codes per row, each distinct value one Python object). Row reads
+    then index arrays; no Arrow scalar and no Python object per row is made."""
+
+    def __init__(self, root: Path, scopes: tuple[str, ...]) -> None:
+        import pyarrow as pa
+        import pyarrow.compute as pc
+
+        valid = [f"{b}_valid_{s}" for s in scopes for b in BRANCH_DIMS]
+        t = pq.read_table(root / ROWS, columns=["episode_index", "frame_index", "index", "subtask_index", "subtask_text", "entities", *valid],
+                          memory_map=True)
+        self.n = t.num_rows
+        self.episode = _narrow(t["episode_index"].to_numpy())
+        self.frame = _narrow(t["frame_index"].to_numpy())
+        self.index = _narrow(t["index"].to_numpy())
+        self.subtask = t["subtask_index"].to_numpy()
+        self.valid = {c: t[c].to_numpy() for c in valid}
+        text = pc.dictionary_encode(t["subtask_text"].combine_chunks())
+        self.text_code = text.indices.to_numpy(zero_copy_only=False)
+        self.texts = text.dictionary.to_pylist()
+        ents = t["entities"].combine_chunks()
+        self.ent_offsets = ents.offsets.to_numpy()
+        flat = pc.dictionary_encode(ents.values) if len(ents.values) else pa.array([], pa.string()).dictionary_encode()
+        self.ent_code = flat.indices.to_numpy(zero_copy_only=False)
+        self.ent_names = flat.dictionary.to_pylist()
+        # the global index: rows are in (episode, frame) order, which is the source's index
+        # order for every LeRobot dataset; otherwise one argsort, once
+        if self.n and np.all(np.diff(self.index) > 0):
+            self.index_sorted, self.index_order = self.index, None
+        else:
+            self.index_order = np.argsort(self.index, kind="stable")
+            self.index_sorted = self.index[self.index_order]
+        del t
+
+    def entities(self, i: int) -> list[str]:
+        names = self.ent_names
+        return [names[c] for c in self.ent_code[self.ent_offsets[i]:self.ent_offsets[i + 1]].tolist()]
+
+    def by_index(self, g: int) -> int:
+        if not _fits(g, self.index_sorted):
+            return -1
+        j = int(np.searchsorted(self.index_sorted, g))
+        if j < self.n and self.index_sorted[j] == g:
+            return j if self.index_order is None else int(self.index_order[j])
+        return -1
+
+    def position(self, episode: int, frame: int) -> int:
+        if not _fits(episode, self.episode) or frame < 0:
+            return -1
+        lo = int(np.searchsorted(self.episode, episode, "left"))
+        i = lo + frame  # rows of an episode are its frames 0..T-1 in order (verify checks it)
+        if i < self.n and self.episode[i] == episode and self.frame[i] == frame:
+            return i
+        hi = int(np.searchsorted(self.episode, episode, "right"))  # a release that breaks the rule: search
+        j = lo + int(np.searchsorted(self.frame[lo:hi], frame))
+        return j if j < hi and self.frame[j] == frame else -1
+
+
+def _fits(x: int, a: np.ndarray) -> bool:
+    """x can be looked up in a (a NumPy search would overflow on an int32 array otherwise)."""
+    info = np.iinfo(a.dtype)
+    return info.min <= x <= info.max
+
+
+def _narrow(a: np.ndarray) -> np.ndarray:
+    """int64 keys as int32 when they fit (half the memory of every worker process)."""
+    if a.size and a.dtype == np.int64 and a.min() >= np.iinfo(np.int32).min and a.max() <= np.iinfo(np.int32).max:
+        return a.astype(np.int32)
+    return a
+
+
 class ReleaseReader:
     """Random access to the rows of one release.
 
     ``reader[i]`` is row i (0-based position in the release, ordered by episode then frame);
-    ``reader.get(episode, frame)`` and ``reader.by_index(global_index)`` join on the keys.
+    ``reader.get(episode, frame)`` and ``reader.by_index(global_index)`` join on the keys
+    (O(log n) searches in arrays made once per process). ``reader.column(name)`` is one
+    column of rows.parquet as NumPy (numbers, flags; per-view lists as [rows, views]) or as
+    Arrow (text, entity lists).
     """
 
     def __init__(self, path: str | Path, scopes: tuple[str, ...] = ("subtask",), raw: bool = False) -> None:
@@ -43,22 +120,28 @@ class ReleaseReader:
         self._shards: dict[tuple[str, str], list[tuple[int, int, str]]] = {}
         for s in self.manifest["shards"]:
             self._shards.setdefault((s["branch"], s["scope"]), []).append((s["row_start"], s["row_stop"], s["path"]))
+        for v in self._shards.values():
+            v.sort()
+        self._starts = {k: [a for a, _, _ in v] for k, v in self._shards.items()}
         self._n = int(self.manifest["rows"]["count"])
         self._open: dict[str, np.ndarray] = {}
-        self._table = None  # rows.parquet as Arrow, loaded on first use in each process
+        self._rows: _Rows | None = None  # per-row arrays, built on first use in each process
+        self._table = None  # rows.parquet as Arrow, only when asked for
         self._episodes = None  # episodes.parquet likewise
+        self._plan: list[tuple] | None = None
 
     # ------------------------------------------------------------------ the row table, lazily
+    @property
+    def rows(self) -> _Rows:
+        if self._rows is None:
+            self._rows = _Rows(self.root, self.scopes)
+        return self._rows
+
     @property
     def table(self):
         """rows.parquet as an Arrow table (columnar, memory-mapped: no Python objects per row)."""
         if self._table is None:
             self._table = pq.read_table(self.root / ROWS, memory_map=True)
-            keys = {c: self._table[c].to_numpy() for c in ("episode_index", "frame_index", "index")}
-            self._keys = keys
-            # (episode, frame) -> position without a Python dict per row: rows are sorted by the key
-            self._key_code = keys["episode_index"].astype(np.int64) * (1 << 32) + keys["frame_index"].astype(np.int64)
-            self._index_order = np.argsort(keys["index"], kind="stable")
         return self._table
 
     @property
@@ -85,74 +168,134 @@ class ReleaseReader:
     def __len__(self) -> int:
         return self._n
 
-    def column(self, name: str) -> list:
-        """A column of rows.parquet (validity, masses, subtask text, ...), in row order."""
-        return self.table[name].to_pylist()
+    def column(self, name: str):
+        """A column of rows.parquet in row order: a NumPy array for numbers and flags (a list
+        column of one value per geometry view as [rows, views]), a pyarrow ChunkedArray for
+        text and entity lists (``.to_pylist()`` for Python objects)."""
+        import pyarrow as pa
+
+        col = pq.read_table(self.root / ROWS, columns=[name], memory_map=True)[name]
+        typ = col.type
+        if pa.types.is_string(typ) or pa.types.is_large_string(typ) or (pa.types.is_list(typ) and pa.types.is_string(typ.value_type)):
+            return col
+        if pa.types.is_list(typ):
+            arr = col.combine_chunks()
+            lens = arr.value_lengths().to_numpy(zero_copy_only=False)
+            flat = arr.flatten().to_numpy(zero_copy_only=False)
+            if len(arr) and (lens == lens[0]).all():
+                return flat.reshape(len(arr), int(lens[0]))
+            return col
+        return col.to_numpy()
 
     # pickling ships paths only: each worker process reopens the table and shards lazily
     def __getstate__(self) -> dict[str, Any]:
         d = self.__dict__.copy()
         d["_open"] = {}
+        d["_rows"] = None
+        d["_plan"] = None
         d["_table"] = None
         d["_episodes"] = None
-        for k in ("_keys", "_key_code", "_index_order"):
-            d.pop(k, None)
         return d
 
     def _shard(self, path: str) -> np.ndarray:
-        if path not in self._open:
-            self._open[path] = np.load(self.root / path, mmap_mode="r")
-        return self._open[path]
+        a = self._open.get(path)
+        if a is None:  # a plain ndarray view of the memory map: indexing it skips np.memmap's Python layer
+            a = self._open[path] = np.load(self.root / path, mmap_mode="r").view(np.ndarray)
+        return a
+
+    def _locate(self, branch: str, scope: str, i: int) -> tuple[np.ndarray, int]:
+        """(shard array, row within it) of release row i."""
+        starts, shards = self._starts[(branch, scope)], self._shards[(branch, scope)]
+        k = bisect_right(starts, i) - 1
+        if k < 0 or i >= shards[k][1]:
+            raise IndexError(f"row {i} is not in any {branch}/{scope} shard")
+        return self._shard(shards[k][2]), i - shards[k][0]
 
     def target(self, branch: str, scope: str, i: int, raw: bool | None = None) -> np.ndarray:
-        for start, stop, path in self._shards[(branch, scope)]:
-            if start <= i < stop:
-                x = np.array(self._shard(path)[i - start], dtype=np.float32)
-                break
-        else:
-            raise IndexError(f"row {i} is not in any {branch}/{scope} shard")
+        a, j = self._locate(branch, scope, int(i))
         if raw if raw is not None else self.raw:
-            return x
-        mean, std = self.stats[f"{branch}|{scope}|mean"], self.stats[f"{branch}|{scope}|std"]
-        return ((x - mean) / std).astype(np.float32)
+            return np.array(a[j], dtype=np.float32)
+        return ((a[j] - self.stats[f"{branch}|{scope}|mean"]) / self.stats[f"{branch}|{scope}|std"]).astype(np.float32)
+
+    def _row_plan(self) -> list[tuple]:
+        """Per target field: its keys, shard starts and entries, statistics and validity
+        array, looked up once so that a row read does no dictionary or string work."""
+        if self._plan is None:
+            r = self.rows
+            self._plan = [(f"{b}_{s}", f"{b}_valid_{s}", self._starts[(b, s)], self._shards[(b, s)],
+                           self.stats[f"{b}|{s}|mean"], self.stats[f"{b}|{s}|std"], r.valid[f"{b}_valid_{s}"])
+                          for s in self.scopes for b in BRANCH_DIMS]
+        return self._plan
 
     def __getitem__(self, i: int) -> dict[str, Any]:
-        if not 0 <= i < len(self):
+        i = int(i)
+        if not 0 <= i < self._n:
             raise IndexError(i)
-        t = self.table
-        row = lambda c: t[c][i].as_py()  # noqa: E731
+        r = self.rows
         out: dict[str, Any] = {
-            "episode_index": int(self._keys["episode_index"][i]),
-            "frame_index": int(self._keys["frame_index"][i]),
-            "index": int(self._keys["index"][i]),
-            "subtask_index": row("subtask_index"),
-            "subtask_text": row("subtask_text"),
-            "entities": row("entities"),
+            "episode_index": int(r.episode[i]),
+            "frame_index": int(r.frame[i]),
+            "index": int(r.index[i]),
+            "subtask_index": int(r.subtask[i]),
+            "subtask_text": r.texts[r.text_code[i]],
+            "entities": r.entities(i),
         }
-        for s in self.scopes:
-            for b in BRANCH_DIMS:
-                out[f"{b}_{s}"] = self.target(b, s, i)
-                out[f"{b}_valid_{s}"] = bool(row(f"{b}_valid_{s}"))
+        raw, opened = self.raw, self._open
+        for key, vkey, starts, shards, mean, std, valid in self._row_plan():
+            k = bisect_right(starts, i) - 1
+            start, stop, path = shards[k]
+            if i >= stop:
+                raise IndexError(f"row {i} is not in any shard of {key}")
+            a = opened.get(path)
+            x = (a if a is not None else self._shard(path))[i - start]
+            out[key] = np.array(x, dtype=np.float32) if raw else ((x - mean) / std).astype(np.float32)
+            out[vkey] = bool(valid[i])
+        return out
+
+    def batch(self, positions) -> dict[str, Any]:
+        """Many rows at once, as stacked arrays: targets float32 [B, D], validity bool [B],
+        keys int64 [B], subtask text as a str array [B], entities a list of lists. The same
+        values as ``[self[i] for i in positions]`` (one fancy index per shard and one
+        standardization per field instead of one per row: for trainers that sample a batch
+        of indices, e.g. a ``BatchSampler`` or ``examples/numpy_batches.py``)."""
+        pos = np.asarray(positions, dtype=np.int64).reshape(-1)
+        if pos.size and (pos.min() < 0 or pos.max() >= self._n):
+            bad = pos[(pos < 0) | (pos >= self._n)][0]
+            raise IndexError(int(bad))
+        r = self.rows
+        out: dict[str, Any] = {
+            "episode_index": r.episode[pos].astype(np.int64), "frame_index": r.frame[pos].astype(np.int64),
+            "index": r.index[pos].astype(np.int64), "subtask_index": r.subtask[pos].astype(np.int64),
+            "subtask_text": np.asarray(r.texts, dtype=str)[r.text_code[pos]] if len(r.texts) else np.zeros(pos.size, str),
+            "entities": [r.entities(int(i)) for i in pos],
+        }
+        for key, vkey, starts, shards, mean, std, valid in self._row_plan():
+            x = np.empty((pos.size, len(mean)), np.float32)
+            k = np.searchsorted(np.asarray(starts), pos, "right") - 1
+            for s in np.unique(k):
+                start, stop, path = shards[s]
+                sel = np.nonzero(k == s)[0]
+                if pos[sel].max() >= stop:
+                    raise IndexError(f"row {int(pos[sel].max())} is not in any shard of {key}")
+                x[sel] = self._shard(path)[pos[sel] - start]
+            out[key] = x if self.raw else ((x - mean) / std).astype(np.float32)
+            out[vkey] = valid[pos].astype(bool)
         return out
 
     def position(self, episode_index: int, frame_index: int) -> int:
-        self.table
-        code = int(episode_index) * (1 << 32) + int(frame_index)
-        i = int(np.searchsorted(self._key_code, code))
-        if i < len(self._key_code) and self._key_code[i] == code:
-            return i
-        raise KeyError(f"release {self.root} has no row for episode {episode_index}, frame {frame_index}")
+        i = self.rows.position(int(episode_index), int(frame_index))
+        if i < 0:
+            raise KeyError(f"release {self.root} has no row for episode {episode_index}, frame {frame_index}")
+        return i
 
     def get(self, episode_index: int, frame_index: int) -> dict[str, Any]:
         return self[self.position(episode_index, frame_index)]
 
     def by_index(self, global_index: int) -> dict[str, Any]:
-        self.table
-        idx = self._keys["index"]
-        j = int(np.searchsorted(idx[self._index_order], int(global_index)))
-        if j < len(idx) and idx[self._index_order[j]] == int(global_index):
-            return self[int(self._index_order[j])]
-        raise KeyError(f"release {self.root} has no row with index {global_index}")
+        i = self.rows.by_index(int(global_index))
+        if i < 0:
+            raise KeyError(f"release {self.root} has no row with index {global_index}")
+        return self[i]
 
 
 def torch_dataset(path: str | Path, scopes: tuple[str, ...] = ("subtask",), raw: bool = False):
@@ -170,6 +313,14 @@ def torch_dataset(path: str | Path, scopes: tuple[str, ...] = ("subtask",), raw:
         def __getitem__(self, i: int) -> dict[str, Any]:
             row = self.reader[i]
             return {k: torch.from_numpy(v) if isinstance(v, np.ndarray) else v for k, v in row.items()}
+
+        def __getitems__(self, indices: list[int]) -> list[dict[str, Any]]:
+            """A DataLoader's whole batch in one read (torch's fetcher calls this when it
+            exists): the rows of ``reader.batch``, the same values as ``__getitem__``."""
+            b = self.reader.batch(indices)
+            cols = {k: torch.from_numpy(v) if v.ndim == 2 else v.tolist() for k, v in b.items() if isinstance(v, np.ndarray)}
+            ents = b["entities"]
+            return [{**{k: v[j] for k, v in cols.items()}, "entities": ents[j]} for j in range(len(ents))]
 
         def get(self, episode_index: int, frame_index: int) -> dict[str, Any]:
             return self[self.reader.position(episode_index, frame_index)]

@@ -130,6 +130,34 @@ def test_duplicated_row(rel_copy):
     assert any("1 rows are duplicated (first: episode 0 frame 7)" in x for x in f)
 
 
+def _regroup_rows(rel: Path, t, group_rows: int) -> None:
+    """rows.parquet rewritten from table t in small row groups (episodes span groups), manifest rehashed."""
+    os.chmod(rel / "rows.parquet", 0o644)
+    pq.write_table(t, rel / "rows.parquet", row_group_size=group_rows, compression="zstd")
+    rewrite_manifest(rel, lambda m: rehash(rel, "rows.parquet", m))
+
+
+def test_verify_reads_rows_row_group_by_row_group(rel_copy):
+    """Every check holds across row groups, with episodes split between groups; a row removed at
+    a group boundary and a key edited inside a later group are each named by episode and frame."""
+    import pyarrow as pa
+
+    t = pq.read_table(rel_copy / "rows.parquet")
+    _regroup_rows(rel_copy, t, 7)
+    assert pq.ParquetFile(rel_copy / "rows.parquet").num_row_groups > 10
+    rep = verify_release(rel_copy)
+    assert rep.ok, rep.describe()
+    _regroup_rows(rel_copy, pa.concat_tables([t.slice(0, 14), t.slice(15)]), 7)  # frame 14 of episode 0: the first row of a group
+    f = failed(verify_release(rel_copy))
+    assert any("exactly one row per source frame: 1 source frames have no row (first: episode 0 frame 14)" in x for x in f), f
+    ep1 = t["episode_index"].to_pylist().index(1)  # the first row of episode 1 (in a later group)
+    vals = t["index"].to_pylist()
+    vals[ep1 + 3] += 1000
+    _regroup_rows(rel_copy, t.set_column(t.schema.get_field_index("index"), "index", pa.array(vals, pa.int64())), 7)
+    f = failed(verify_release(rel_copy))
+    assert f == ["global index = episode start + frame: 1 rows, first: episode 1 frame 3"], f
+
+
 def _rewrite_episodes(rel: Path, column: str, episode: int, value, rehash_it: bool) -> None:
     import pyarrow as pa
 

@@ -110,26 +110,31 @@ def verify_release(path: Path, config: str | Path | None = None, stats_rtol: flo
         listed.add(man["card"]["path"])
     extra = sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file() and str(p.relative_to(root)) not in listed)
     rep.add("no files the manifest does not list", not extra, f"{len(extra)} unlisted: {', '.join(extra[:5])}" if extra else "")
-    # ------------------------------------------------------------ rows (numeric columns as NumPy; strings stay Arrow)
+    # ------------------------------------------------------------ episodes.parquet, then rows.parquet row group by row group
+    # Memory is bounded by one row group of rows.parquet (plus a few integers per episode), whatever the row count.
     if not files_ok and not ((root / ROWS).exists() and (root / EPISODES).exists()):
         return rep
+    eps = _check_episodes(rep, root, man)  # runs even when a hash failed, to name the episode
+    if eps is None:
+        return rep
     try:
-        table = pq.read_table(root / ROWS, columns=[c for c in ROW_COLUMNS if c not in ("split", "task")], memory_map=True)
-        text = pq.read_table(root / ROWS, columns=["split", "task"], memory_map=True)
+        pf = pq.ParquetFile(root / ROWS)
+        missing = [c for c in ROW_COLUMNS if c not in pf.schema_arrow.names]
+        if missing:
+            raise ValueError(f"columns {missing} are missing")
     except Exception as e:  # a damaged or foreign table
         rep.add(f"{ROWS} readable", False, f"{type(e).__name__}: {e}")
         return rep
-    cols = {c: table[c].to_numpy(zero_copy_only=False) for c in ROW_COLUMNS if not c.startswith(("geometry_view", "split", "task"))}
-    n = table.num_rows
-    # ------------------------------------------------------------ episodes.parquet (row group by row group), against the rows
-    eps = _check_episodes(rep, root, man, cols, text)  # runs even when a hash failed, to name the episode
-    if not files_ok or eps is None:
+    n = pf.metadata.num_rows
+    if not files_ok:  # only the agreement of the two tables, to name the tampered episode
+        tally = _scan_rows(pf, eps, man, None)
+        if tally is not None:
+            rep.add(f"{EPISODES}: agrees with {ROWS}", not tally.problems, "; ".join(tally.problems[:5]))
         return rep
     rep.add("row count", n == man["rows"]["count"] == man["counts"]["rows"], f"table {n}, manifest {man['rows']['count']}/{man['counts']['rows']}")
-    _check_row_coverage(rep, eps, cols)
 
     # ------------------------------------------------------------ shards
-    targets: dict[tuple[str, str], list[tuple[int, int, Path]]] = {}  # shard by shard: memory stays at one shard
+    targets: dict[tuple[str, str], list[tuple[int, int, Path]]] = {}
     for b, dim in BRANCH_DIMS.items():
         for s in SCOPES:
             shards = sorted((x for x in man["shards"] if x["branch"] == b and x["scope"] == s), key=lambda x: x["row_start"])
@@ -149,53 +154,33 @@ def verify_release(path: Path, config: str | Path | None = None, stats_rtol: flo
                 ok, why = False, f"shards cover {pos} rows, the table has {n}"
             if rep.add(f"shards {b}/{s}: shapes, dtype, row ranges", ok, why):
                 targets[(b, s)] = parts
-    if len(targets) != len(BRANCH_DIMS) * len(SCOPES):
-        return rep
+    complete = len(targets) == len(BRANCH_DIMS) * len(SCOPES)
 
-    # ------------------------------------------------------------ values
-    geo_view_mass = {s: _list_col(table, f"geometry_view_mass_{s}") for s in SCOPES}
-    geo_view_valid = {s: _list_col(table, f"geometry_view_valid_{s}") for s in SCOPES}
-    H, K = man["targets"]["motion"]["horizon"], man["targets"]["motion"]["clip_frames"]
-    ep_col, fr_col = cols["episode_index"], cols["frame_index"]
-    # a clip is complete when its last frame t + round(K*H/K) = t + H exists: frame < length - H
-    row_len = _per_row(eps["episode_index"], eps["length"], ep_col)
-    last = max(clip_frames(0, H, K))
-    expect_complete = (fr_col >= 0) & (fr_col + last < row_len) & ~cols["excluded"].astype(bool)  # an excluded episode has no clips
-    rep.add("clip schedule", np.array_equal(cols["motion_clip_complete"].astype(bool), expect_complete),
-            f"{int((cols['motion_clip_complete'].astype(bool) != expect_complete).sum())} rows disagree with t + round(k*H/K) < length")
-    excluded = cols["excluded"].astype(bool)
-    train_eps = eps["episode_index"][eps["train"]]
-    in_train = np.isin(ep_col, train_eps)
-    moments: dict[tuple[str, str], Moments] = {}
+    # ------------------------------------------------------------ rows: keys, agreement with episodes.parquet, values
+    tally = _scan_rows(pf, eps, man, targets if complete else None)
+    if tally is None:
+        rep.add(f"{ROWS} readable", False, "a row group cannot be read")
+        return rep
+    rep.add(f"{EPISODES}: agrees with {ROWS}", not tally.problems, "; ".join(tally.problems[:5]))
+    rep.add("exactly one row per source frame", not tally.coverage_detail(), "; ".join(tally.coverage_detail()))
+    rep.add("global index = episode start + frame", not tally.bad_index.count, tally.bad_index.detail())
+    rep.add("rows ordered by (episode, frame)", not tally.unordered.count, "")
+    if not complete:
+        return rep
+    rep.add("clip schedule", not tally.clip.count, f"{tally.clip.count} rows disagree with t + round(k*H/K) < length")
     for b in BRANCH_DIMS:
         for s in SCOPES:
-            valid = cols[f"{b}_valid_{s}"].astype(bool)
-            finite = np.ones(n, bool)
-            nz = np.zeros(n, bool)
-            m = Moments.empty(BRANCH_DIMS[b])
-            for start, stop, path in targets[(b, s)]:
-                for a, chunk in _shard_chunks(path, BRANCH_DIMS[b]):  # bounded chunks of one shard
-                    r0 = start + a
-                    r1 = r0 + len(chunk)
-                    finite[r0:r1] = np.isfinite(chunk).all(axis=1)
-                    nz[r0:r1] = np.any(chunk != 0, axis=1)
-                    sel = in_train[r0:r1] & valid[r0:r1]
-                    if sel.any():
-                        m = m.merge(Moments.of(chunk[sel]))
-            moments[(b, s)] = m
-            rep.add(f"{b}/{s}: finite", finite.all(), _rows_detail(cols, ~finite))
-            rep.add(f"{b}/{s}: invalid rows are exact zeros", not np.any(nz & ~valid), _rows_detail(cols, nz & ~valid))
+            rep.add(f"{b}/{s}: finite", not tally.nonfinite[(b, s)].count, tally.nonfinite[(b, s)].detail())
+            rep.add(f"{b}/{s}: invalid rows are exact zeros", not tally.nonzero[(b, s)].count, tally.nonzero[(b, s)].detail())
+            rule = tally.rule[(b, s)]
             if b == "geometry":
-                vm, vv = geo_view_mass[s], geo_view_valid[s]
-                rule = (vm > 0).any(axis=1) & ~excluded
-                ok = np.array_equal(vv, vm > 0) and np.array_equal(valid, rule)
-                bad = (valid != rule) | np.any(vv != (vm > 0), axis=1)
-                rep.add(f"geometry/{s}: validity = some view has mask mass", ok, _rows_detail(cols, bad))
+                rep.add(f"geometry/{s}: validity = some view has mask mass", not rule.count, rule.detail())
             else:
-                rule = (cols[f"motion_mass_{s}"] > 0) & expect_complete & ~excluded
-                rep.add(f"motion/{s}: validity = mask mass and complete clip", np.array_equal(valid, rule), _rows_detail(cols, valid != rule))
-            count = int(valid.sum())
+                rep.add(f"motion/{s}: validity = mask mass and complete clip", not rule.count, rule.detail())
+            count = tally.valid[(b, s)]
             rep.add(f"{b}/{s}: valid count", count == man["counts"][b][s], f"rows say {count}, manifest {man['counts'][b][s]}")
+    moments = tally.moments
+    train_eps = eps["episode_index"][eps["train"]]
 
     # ------------------------------------------------------------ statistics
     with np.load(root / STATS) as z:
@@ -236,34 +221,215 @@ ROW_COLUMNS = ["episode_index", "frame_index", "index", "split", "excluded", "ta
                *[f"geometry_view_{k}_{s}" for s in SCOPES for k in ("valid", "mass")]]
 
 
-def _shard_chunks(path: Path, dim: int):
-    """(row offset, rows) of a shard, CHUNK_ROWS at a time, by plain reads: a memory map would
-    keep every page it touched resident, i.e. the whole shard."""
-    with open(path, "rb") as f:
-        version = np.lib.format.read_magic(f)
-        read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
-        shape, _, dtype = read_header(f)
-        a = 0
-        while a < shape[0]:
-            chunk = np.fromfile(f, dtype=dtype, count=min(CHUNK_ROWS, shape[0] - a) * dim).reshape(-1, dim)
-            yield a, chunk
-            a += len(chunk)
+class _Shards:
+    """Rows [r0, r1) of one branch and scope across its shard files, CHUNK_ROWS at a time, by
+    plain reads (a memory map would keep every page it touched resident: the whole shard)."""
+
+    def __init__(self, parts: list[tuple[int, int, Path]], dim: int) -> None:
+        self.parts, self.dim = parts, dim
+        self._open: tuple[int, Any, int] | None = None  # (part, file, data offset)
+
+    def _file(self, k: int):
+        if self._open is None or self._open[0] != k:
+            if self._open is not None:
+                self._open[1].close()
+            f = open(self.parts[k][2], "rb")
+            version = np.lib.format.read_magic(f)
+            (np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0)(f)
+            self._open = (k, f, f.tell())
+        return self._open[1], self._open[2]
+
+    def chunks(self, r0: int, r1: int):
+        k = 0
+        while r0 < r1:
+            while self.parts[k][1] <= r0:
+                k += 1
+            start, stop, _ = self.parts[k]
+            f, data = self._file(k)
+            take = min(r1, stop, r0 + CHUNK_ROWS) - r0
+            f.seek(data + (r0 - start) * self.dim * 4)
+            yield r0, np.fromfile(f, dtype="<f4", count=take * self.dim).reshape(take, self.dim)
+            r0 += take
+
+    def close(self) -> None:
+        if self._open is not None:
+            self._open[1].close()
+            self._open = None
 
 
-def _per_row(keys: np.ndarray, values: np.ndarray, ep_col: np.ndarray, missing: int = -1) -> np.ndarray:
-    """values[k] for each row's episode (keys sorted); ``missing`` where the episode is unknown."""
-    if not len(ep_col):
-        return np.zeros(0, np.int64)
-    pos = np.clip(np.searchsorted(keys, ep_col), 0, max(len(keys) - 1, 0))
-    known = (keys[pos] == ep_col) if len(keys) else np.zeros(len(ep_col), bool)
-    return np.where(known, values[pos] if len(keys) else missing, missing)
+class _Rows:
+    """A count of rows that break a rule, and the first one's (episode, frame)."""
+
+    def __init__(self) -> None:
+        self.count, self.first = 0, None
+
+    def add(self, bad: np.ndarray, ep: np.ndarray, fr: np.ndarray) -> None:
+        c = int(np.count_nonzero(bad))
+        if c:
+            if self.first is None:
+                j = int(np.argmax(bad))
+                self.first = (int(ep[j]), int(fr[j]))
+            self.count += c
+
+    def detail(self) -> str:
+        return f"{self.count} rows, first: episode {self.first[0]} frame {self.first[1]}" if self.count else ""
 
 
-def _check_episodes(rep: VerifyReport, root: Path, man: dict[str, Any], cols: dict[str, np.ndarray], text) -> dict[str, np.ndarray] | None:
+class _Tally:
+    """What the row pass found, accumulated row group by row group."""
+
+    def __init__(self, n_episodes: int) -> None:
+        self.problems: list[str] = []
+        self.rows_per_episode = np.zeros(n_episodes, np.int64)
+        self.first_gap = np.full(n_episodes, -1, np.int64)  # first frame without a row, where a later one has a row
+        self.dups, self.extra, self.unordered, self.bad_index, self.clip = _Rows(), _Rows(), _Rows(), _Rows(), _Rows()
+        keys = [(b, s) for b in BRANCH_DIMS for s in SCOPES]
+        self.nonfinite = {k: _Rows() for k in keys}
+        self.nonzero = {k: _Rows() for k in keys}
+        self.rule = {k: _Rows() for k in keys}
+        self.valid = {k: 0 for k in keys}
+        self.moments = {k: Moments.empty(BRANCH_DIMS[k[0]]) for k in keys}
+        self.lengths = np.zeros(0, np.int64)
+        self.episodes = np.zeros(0, np.int64)
+
+    def coverage_detail(self) -> list[str]:
+        out = []
+        short = np.nonzero(self.rows_per_episode < self.lengths)[0]
+        gaps = np.nonzero(self.first_gap >= 0)[0]
+        missing = int(np.maximum(self.lengths - self.rows_per_episode, 0).sum())
+        if missing:
+            k = int(min(short.min() if short.size else 1 << 62, gaps.min() if gaps.size else 1 << 62))
+            f = int(self.first_gap[k]) if self.first_gap[k] >= 0 else int(self.rows_per_episode[k])
+            out.append(f"{missing} source frames have no row (first: episode {int(self.episodes[k])} frame {f})")
+        if self.dups.count:
+            out.append(f"{self.dups.count} rows are duplicated (first: episode {self.dups.first[0]} frame {self.dups.first[1]})")
+        if self.extra.count:
+            out.append(f"{self.extra.count} rows are not source frames (first: episode {self.extra.first[0]} frame {self.extra.first[1]})")
+        return out
+
+
+def _scan_rows(pf, eps: dict[str, Any], man: dict[str, Any], targets: dict | None) -> _Tally | None:
+    """One pass over rows.parquet, row group by row group: keys (one row per source frame, in
+    order, the right global index), agreement with episodes.parquet (split, task, exclusion,
+    first global index, length) and, with ``targets``, every value check and the statistics'
+    moments over the shards' rows of the group."""
+    import pyarrow.compute as pc
+
+    t_ep, t_len, t_from = eps["episode_index"], eps["length"], eps["global_from"]
+    tally = _Tally(len(t_ep))
+    tally.lengths, tally.episodes = np.maximum(t_len, 0), t_ep
+    H, K = man["targets"]["motion"]["horizon"], man["targets"]["motion"]["clip_frames"]
+    last = max(clip_frames(0, H, K))
+    readers = {k: _Shards(v, BRANCH_DIMS[k[0]]) for k, v in targets.items()} if targets else {}
+    prev_code = -1
+    first_seen = np.zeros(len(t_ep), bool)
+    reported: set[tuple[str, int]] = set()
+    r0 = 0
+    t_prev_ep, t_prev_fr = None, None
+    try:
+        for g in range(pf.num_row_groups):
+            try:
+                t = pf.read_row_group(g, columns=ROW_COLUMNS)
+            except Exception:
+                return None
+            m = t.num_rows
+            ep = t["episode_index"].to_numpy().astype(np.int64)
+            fr = t["frame_index"].to_numpy().astype(np.int64)
+            idx = t["index"].to_numpy().astype(np.int64)
+            excluded = t["excluded"].to_numpy(zero_copy_only=False).astype(bool)
+            # keys: strictly increasing (episode, frame); each row a frame of a known episode
+            code = (ep << 32) | (fr & 0xFFFFFFFF)
+            d = np.diff(np.concatenate([[prev_code], code]))
+            tally.dups.add(d == 0, ep, fr)
+            tally.unordered.add(d < 0, ep, fr)
+            prev_code = int(code[-1]) if m else prev_code
+            k = np.clip(np.searchsorted(t_ep, ep), 0, max(len(t_ep) - 1, 0))
+            known = (t_ep[k] == ep) if len(t_ep) else np.zeros(m, bool)
+            row_len = np.where(known, t_len[k] if len(t_ep) else 0, -1)
+            frame_ok = known & (fr >= 0) & (fr < row_len)
+            tally.extra.add(~frame_ok & (d != 0), ep, fr)
+            counted = frame_ok & (d > 0)
+            np.add.at(tally.rows_per_episode, k[counted], 1)
+            # a frame skipped inside an episode: this row's frame is beyond the previous one + 1
+            prev_fr = np.concatenate([[-1], fr[:-1]]) if m else fr
+            same = np.concatenate([[False], ep[1:] == ep[:-1]]) if m else np.zeros(0, bool)
+            if m and t_prev_ep is not None and ep[0] == t_prev_ep:
+                same[0], prev_fr[0] = True, t_prev_fr
+            expect = np.where(same, prev_fr + 1, 0)
+            gap = counted & (fr > expect)
+            for j in np.nonzero(gap)[0]:
+                if tally.first_gap[k[j]] < 0:
+                    tally.first_gap[k[j]] = expect[j]
+            t_prev_ep, t_prev_fr = (int(ep[-1]), int(fr[-1])) if m else (None, None)
+            gfrom = np.where(known, t_from[k] if len(t_ep) else 0, -1)
+            tally.bad_index.add(np.where(gfrom >= 0, gfrom + fr, -1) != idx, ep, fr)
+            # agreement with episodes.parquet, at each episode's first row
+            new = known & ~first_seen[k]
+            for j in np.nonzero(new)[0]:
+                e = int(ep[j])
+                first_seen[k[j]] = True
+                if idx[j] != t_from[k[j]] and fr[j] == 0:
+                    tally.problems.append(f"episode {e}: global_from {int(t_from[k[j]])}, its first row in {ROWS} has index {int(idx[j])}")
+                if excluded[j] != eps["excluded"][k[j]]:
+                    tally.problems.append(f"episode {e}: excluded is {'set' if eps['excluded'][k[j]] else 'empty'}, {ROWS} says {'excluded' if excluded[j] else 'not excluded'}")
+            for c in ("split", "task"):
+                mine = eps[c].take(pa_array(k[known]))
+                theirs = t[c].filter(pa_array_bool(known))
+                diff = pc.invert(pc.fill_null(pc.equal(mine, theirs), False)).to_numpy(zero_copy_only=False)
+                for j in np.nonzero(diff)[0][:1]:
+                    e = int(ep[known][j])
+                    if (c, e) not in reported:
+                        reported.add((c, e))
+                        tally.problems.append(f"episode {e}: {c} {mine[int(j)].as_py()!r}, {ROWS} says {theirs[int(j)].as_py()!r}")
+            if readers:
+                in_train = known & (eps["train"][k] if len(t_ep) else np.zeros(m, bool))
+                _check_values(tally, t, readers, r0, ep, fr, row_len, excluded, in_train, last)
+            r0 += m
+    finally:
+        for rd in readers.values():
+            rd.close()
+    for j in np.nonzero(tally.rows_per_episode != tally.lengths)[0][:5]:
+        tally.problems.append(f"episode {int(t_ep[j])}: length {int(t_len[j])}, {ROWS} has {int(tally.rows_per_episode[j])} rows")
+    return tally
+
+
+def _check_values(tally: _Tally, t, readers: dict, r0: int, ep: np.ndarray, fr: np.ndarray, row_len: np.ndarray, excluded: np.ndarray,
+                  in_train: np.ndarray, last: int) -> None:
+    """The value checks of one row group (rows r0 .. r0 + len(t) of the release)."""
+    m = t.num_rows
+    expect_complete = (fr >= 0) & (fr + last < row_len) & ~excluded  # an excluded episode has no clips
+    tally.clip.add(t["motion_clip_complete"].to_numpy(zero_copy_only=False).astype(bool) != expect_complete, ep, fr)
+    for (b, s), rd in readers.items():
+        valid = t[f"{b}_valid_{s}"].to_numpy(zero_copy_only=False).astype(bool)
+        finite, nz = np.ones(m, bool), np.zeros(m, bool)
+        mom = tally.moments[(b, s)]
+        for a, chunk in rd.chunks(r0, r0 + m):
+            lo, hi = a - r0, a - r0 + len(chunk)
+            finite[lo:hi] = np.isfinite(chunk).all(axis=1)
+            nz[lo:hi] = np.any(chunk != 0, axis=1)
+            sel = in_train[lo:hi] & valid[lo:hi]
+            if sel.any():
+                mom = mom.merge(Moments.of(chunk[sel]))
+        tally.moments[(b, s)] = mom
+        tally.nonfinite[(b, s)].add(~finite, ep, fr)
+        tally.nonzero[(b, s)].add(nz & ~valid, ep, fr)
+        if b == "geometry":
+            vm, vv = _list_col(t, f"geometry_view_mass_{s}"), _list_col(t, f"geometry_view_valid_{s}")
+            rule = (vm > 0).any(axis=1) & ~excluded if vm.size else np.zeros(m, bool)
+            bad = (valid != rule) | (np.any(vv != (vm > 0), axis=1) if vm.size else np.zeros(m, bool))
+        else:
+            rule = (t[f"motion_mass_{s}"].to_numpy(zero_copy_only=False) > 0) & expect_complete & ~excluded
+            bad = valid != rule
+        tally.rule[(b, s)].add(bad, ep, fr)
+        tally.valid[(b, s)] += int(valid.sum())
+
+
+def _check_episodes(rep: VerifyReport, root: Path, man: dict[str, Any]) -> dict[str, Any] | None:
     """episodes.parquet, one row group at a time: its schema and order, the per-episode stage
     fingerprints against the manifest's digests, exclusions and split counts against the
-    manifest, and length, global start, split, task and exclusion against rows.parquet.
-    Returns the NumPy columns the row checks need (3 integers and 2 flags per episode)."""
+    manifest. Returns what the row pass needs: 3 integers and 2 flags per episode as NumPy,
+    split and task as Arrow."""
+    import pyarrow as pa
     import pyarrow.compute as pc
 
     path = root / EPISODES
@@ -278,17 +444,15 @@ def _check_episodes(rep: VerifyReport, root: Path, man: dict[str, Any], cols: di
     if not rep.add(f"{EPISODES}: columns", not missing, f"missing {missing}" if missing else ""):
         return None
     digests = {k: hashlib.sha256() for k in per_ep}
-    out: dict[str, list[np.ndarray]] = {k: [] for k in ("episode_index", "length", "global_from", "excluded", "train")}
+    out: dict[str, list] = {k: [] for k in ("episode_index", "length", "global_from", "excluded", "train", "split", "task")}
     problems: list[str] = []
     splits: dict[str, dict[str, int]] = {}
     excluded_found: dict[str, str] = {}
-    ep_col = cols["episode_index"].astype(np.int64)
     prev = -1
     for g in range(pf.num_row_groups):
         t = pf.read_row_group(g, columns=need)
         idx = t["episode_index"].to_numpy().astype(np.int64)
         length = t["length"].to_numpy().astype(np.int64)
-        gfrom = t["global_from"].to_numpy().astype(np.int64)
         exc = t["excluded"].is_valid().to_numpy(zero_copy_only=False)
         order = np.diff(np.concatenate([[prev], idx]))
         if len(idx) and (order <= 0).any():
@@ -304,39 +468,21 @@ def _check_episodes(rep: VerifyReport, root: Path, man: dict[str, Any], cols: di
             splits.setdefault(sp.as_py(), {"episodes": 0, "rows": 0})["episodes"] += c.as_py()
         for sp in splits:
             splits[sp]["rows"] += int(length[pc.equal(t["split"], sp).to_numpy(zero_copy_only=False)].sum())
-        # against rows.parquet (sorted by episode): rows per episode, first global index, split, task, exclusion
-        lo, hi = np.searchsorted(ep_col, idx, "left"), np.searchsorted(ep_col, idx, "right")
-        bad = np.nonzero(hi - lo != length)[0]
-        if bad.size:
-            j = bad[0]
-            problems.append(f"episode {int(idx[j])}: length {int(length[j])}, {ROWS} has {int(hi[j] - lo[j])} rows ({bad.size} episodes disagree)")
-        has = np.nonzero(hi > lo)[0]
-        if has.size:
-            first = lo[has]
-            if (cols["index"][first] != gfrom[has]).any():
-                j = has[np.argmax(cols["index"][first] != gfrom[has])]
-                problems.append(f"episode {int(idx[j])}: global_from {int(gfrom[j])}, its first row in {ROWS} has index {int(cols['index'][lo[j]])}")
-            if (cols["excluded"][first].astype(bool) != exc[has]).any():
-                j = has[np.argmax(cols["excluded"][first].astype(bool) != exc[has])]
-                problems.append(f"episode {int(idx[j])}: excluded is {'set' if exc[j] else 'empty'}, {ROWS} says {'excluded' if not exc[j] else 'not excluded'}")
-            span = np.arange(lo[has[0]], hi[has[-1]])
-            owner = np.searchsorted(hi[has], span, "right")  # each row -> its episode in this group
-            for c in ("split", "task"):
-                mine = t[c].take(pa_array(has[owner]))
-                theirs = text[c].take(pa_array(span))
-                diff = pc.invert(pc.fill_null(pc.equal(mine, theirs), False)).to_numpy(zero_copy_only=False)
-                if diff.any():
-                    j = has[owner[np.argmax(diff)]]
-                    problems.append(f"episode {int(idx[j])}: {c} {t[c][int(j)].as_py()!r}, {ROWS} says {theirs[int(np.argmax(diff))].as_py()!r}")
         out["episode_index"].append(idx)
         out["length"].append(length)
-        out["global_from"].append(gfrom)
+        out["global_from"].append(t["global_from"].to_numpy().astype(np.int64))
         out["excluded"].append(exc)
         out["train"].append(pc.equal(t["split"], "train").to_numpy(zero_copy_only=False) & ~exc)
-    arrays = {k: np.concatenate(v) if v else np.zeros(0, bool if k in ("excluded", "train") else np.int64) for k, v in out.items()}
+        out["split"].append(t["split"].combine_chunks())
+        out["task"].append(t["task"].combine_chunks())
+    arrays: dict[str, Any] = {k: np.concatenate(v) if v else np.zeros(0, bool if k in ("excluded", "train") else np.int64)
+                              for k, v in out.items() if k not in ("split", "task")}
+    for k in ("split", "task"):
+        arrays[k] = pa.concat_arrays(out[k]) if out[k] else pa.array([], pa.string())
     rep.add(f"{EPISODES}: episode count", len(arrays["episode_index"]) == man["episodes"]["count"],
             f"{len(arrays['episode_index'])} episodes, manifest says {man['episodes']['count']}")
-    rep.add(f"{EPISODES}: agrees with {ROWS}", not problems, "; ".join(problems[:5]))
+    if problems:
+        rep.add(f"{EPISODES}: episodes in order", False, "; ".join(problems[:5]))
     bad_fp = [s for s, h in digests.items() if h.hexdigest() != per_ep[s]["digest"]]
     rep.add(f"{EPISODES}: per-episode stage fingerprints", not bad_fp, f"{', '.join(bad_fp)}: column differs from the manifest's digest" if bad_fp else "")
     rep.add(f"{EPISODES}: exclusions", excluded_found == man["excluded_episodes"],
@@ -353,6 +499,12 @@ def pa_array(x: np.ndarray):
     return pa.array(np.asarray(x, np.int64))
 
 
+def pa_array_bool(x: np.ndarray):
+    import pyarrow as pa
+
+    return pa.array(np.asarray(x, bool))
+
+
 def _list_col(table, name: str) -> np.ndarray:
     """A list column with one entry per geometry view, as [rows, views] (columnar)."""
     col = table[name].combine_chunks()
@@ -366,44 +518,6 @@ def _list_col(table, name: str) -> np.ndarray:
     vals = col.to_pylist()  # ragged (a damaged table): the slow path, padded
     width = int(lens.max())
     return np.array([v + [0] * (width - len(v)) for v in vals])
-
-
-def _rows_detail(cols: dict[str, np.ndarray], bad: np.ndarray) -> str:
-    idx = np.nonzero(bad)[0]
-    if not idx.size:
-        return ""
-    i = idx[0]
-    return f"{idx.size} rows, first: episode {int(cols['episode_index'][i])} frame {int(cols['frame_index'][i])}"
-
-
-def _check_row_coverage(rep: VerifyReport, eps: dict[str, np.ndarray], cols: dict[str, np.ndarray]) -> None:
-    """One row per source frame, in (episode, frame) order, with the right global index;
-    vectorised over the rows (no Python object per row)."""
-    ep_col, fr_col = cols["episode_index"].astype(np.int64), cols["frame_index"].astype(np.int64)
-    code = (ep_col << 32) | fr_col
-    lengths = np.maximum(eps["length"], 0)
-    starts = np.repeat(np.cumsum(lengths) - lengths, lengths)
-    expected = (np.repeat(eps["episode_index"], lengths) << 32) | (np.arange(int(lengths.sum()), dtype=np.int64) - starts)
-    expected.sort()
-    detail = []
-    if not np.array_equal(code, expected):
-        uniq, counts = np.unique(code, return_counts=True)
-        missing = np.setdiff1d(expected, uniq)
-        extra = np.setdiff1d(uniq, expected)
-        dups = uniq[counts > 1]
-        split = lambda c: (int(c >> 32), int(c & 0xFFFFFFFF))  # noqa: E731
-        if missing.size:
-            detail.append(f"{missing.size} source frames have no row (first: episode {split(missing[0])[0]} frame {split(missing[0])[1]})")
-        if dups.size:
-            detail.append(f"{dups.size} rows are duplicated (first: episode {split(dups[0])[0]} frame {split(dups[0])[1]})")
-        if extra.size:
-            detail.append(f"{extra.size} rows are not source frames (first: episode {split(extra[0])[0]} frame {split(extra[0])[1]})")
-    rep.add("exactly one row per source frame", not detail, "; ".join(detail))
-    gfrom = _per_row(eps["episode_index"], eps["global_from"], ep_col)
-    gidx = np.where(gfrom >= 0, gfrom + fr_col, -1)
-    bad = gidx != cols["index"]
-    rep.add("global index = episode start + frame", not bad.any(), _rows_detail(cols, bad))
-    rep.add("rows ordered by (episode, frame)", bool(np.all(np.diff(code) >= 0)), "")
 
 
 def _check_fingerprints(rep: VerifyReport, man: dict[str, Any], config_path: Path) -> None:

@@ -13,6 +13,8 @@ from focal_prep.math.atoms import atom_codes, entity_bits, frame_atom_coverage, 
 from focal_prep.math.coverage import patch_coverage, track4world_grid_map, vggt_grid_map
 from focal_prep.math.pooling import atom_sums, geometry_target, geometry_target_from_sums, motion_target, motion_target_from_sums
 
+from .atom_units import synthetic_units, time_pool
+
 
 def blobs(rng, n, h, w):
     """n random overlapping discs and boxes [n, h, w]."""
@@ -245,6 +247,47 @@ def test_damaged_atom_caches_are_named_errors(demo_copy):
     report = run_plan(build_plan(cfg, stage="pool", episodes=[0], force=True), progress=False)
     assert len(report.failures) == 1 and "do not match the masks' atoms" in report.failures[0].message and "frame 0" in report.failures[0].message
     (d / ATOMS_FILE).write_bytes(good)
+
+    # masks edited under a finished teacher unit: pool names the stale cache without reading a mask pixel
+    from focal_prep.masks import EpisodeMasks
+    from focal_prep.stages.common import MASKS_FILE
+
+    m_dir = _cache_dir(cfg, "masks", 0)
+    masks_good = (m_dir / MASKS_FILE).read_bytes()
+    m = EpisodeMasks.load(m_dir / MASKS_FILE)
+    key = next(iter(m.masks))
+    m.masks[key][3, 0, 0] = ~m.masks[key][3, 0, 0]
+    m.save(m_dir / MASKS_FILE)
+    report = run_plan(build_plan(cfg, stage="pool", episodes=[0], force=True), progress=False)
+    assert len(report.failures) == 1 and "computed from other masks" in report.failures[0].message and "stale cache" in report.failures[0].message
+    (m_dir / MASKS_FILE).write_bytes(masks_good)
+    assert run_plan(build_plan(cfg, stage="pool", episodes=[0], force=True), progress=False).ok
+
+
+def test_pool_reads_the_atom_cache_not_the_mask_planes(tmp_path, monkeypatch):
+    """pool's cost is the atom table's: it never unpacks a mask plane (the teacher pass sealed its
+    cache with the masks file's SHA-256 and per-(frame, view) checksums of the codes)."""
+    from focal_prep.masks import EpisodeMasks
+    from focal_prep.stages.common import AtomSums
+
+    dirs = synthetic_units(tmp_path / "ep", 12, 48, 64)
+    atoms = AtomSums.load(dirs["geometry"] / "atoms.npz")
+    assert atoms.partition.shape == (12, 2) and len(atoms.masks_sha256) == 64
+    masks = EpisodeMasks.load(dirs["masks"] / "masks.npz")
+    want = {(int(f), int(v)): set() for f, v in zip(atoms.frame, atoms.view)}
+    for f, v, c in zip(atoms.frame, atoms.view, atoms.code):
+        want[(int(f), int(v))].add(int(c))
+    for (f, v), codes in want.items():  # the cached partition is the masks' partition
+        assert codes == set(np.unique(masks.frame_codes(["image", "wrist_image"][v], f)).tolist())
+
+    def no_planes(*a, **k):
+        raise AssertionError("pool unpacked mask planes")
+
+    monkeypatch.setattr(EpisodeMasks, "load", no_planes)
+    monkeypatch.setattr(EpisodeMasks, "frame_codes", no_planes)
+    time_pool(dirs, 12, ["image", "wrist_image"], "image", tmp_path / "ep", 1)
+    with np.load(tmp_path / "ep" / "pool-0" / "geometry.npz") as z:
+        assert z["valid|subtask"].any() and np.isfinite(z["target|subtask"]).all()
 
 
 def test_audit_tolerance_passes_a_bf16_teacher_and_fails_a_drift():

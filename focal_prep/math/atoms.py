@@ -77,7 +77,40 @@ def sum_atoms(index: np.ndarray, sums: np.ndarray, mass: np.ndarray, selected: n
     sel = np.nonzero(selected)[0]
     num = np.zeros((n_groups, sums.shape[1]), np.float64)
     m = np.zeros(n_groups, np.float64)
-    if sel.size:
-        np.add.at(num, index[sel], sums[sel].astype(np.float64))
-        np.add.at(m, index[sel], mass[sel].astype(np.float64))
+    if not sel.size:
+        return num, m
+    g = np.asarray(index)[sel]
+    x, w = sums[sel].astype(np.float64), mass[sel].astype(np.float64)
+    if np.all(g[1:] >= g[:-1]):
+        # rows grouped (a cache's order): add the k-th atom of every group at once, k = 0, 1, ...
+        # (a group holds a few atoms). The additions per group happen in row order, as
+        # np.add.at makes them, so the sums are bit-identical; np.add.at is ~10x slower.
+        first = np.concatenate([[0], np.nonzero(g[1:] != g[:-1])[0] + 1])
+        rank = np.arange(len(g)) - np.repeat(first, np.diff(np.concatenate([first, [len(g)]])))
+        for k in range(int(rank.max()) + 1):
+            r = np.nonzero(rank == k)[0]
+            num[g[r]] += x[r]
+            m[g[r]] += w[r]
+        return num, m
+    np.add.at(num, g, x)
+    np.add.at(m, g, w)
     return num, m
+
+
+def partition_checksums(frame: np.ndarray, view: np.ndarray, code: np.ndarray, length: int, views: int) -> np.ndarray:
+    """Per (frame, view), an order-free 64-bit checksum of its atoms' codes: uint64 [length, views].
+
+    The teacher pass records it beside the sums it computed from the masks' partition; pool
+    recomputes it from the cached table (O(atoms), whatever the image size) to find a damaged
+    or edited cache without re-deriving the partition from the masks' pixels. Each code is
+    mixed (splitmix64) and the mixes are added modulo 2**64, so the checksum does not depend
+    on row order; an empty (frame, view) has checksum 0."""
+    x = np.asarray(code, dtype=np.int64).view(np.uint64) + np.uint64(0x9E3779B97F4A7C15)
+    x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    x = x ^ (x >> np.uint64(31))
+    out = np.zeros(int(length) * int(views), np.uint64)
+    group = np.asarray(frame, np.int64) * int(views) + np.asarray(view, np.int64)
+    ok = (group >= 0) & (group < out.size)
+    np.add.at(out, group[ok], x[ok])
+    return out.reshape(int(length), int(views))

@@ -87,7 +87,13 @@ class AtomSums:
 
     Rows are sorted by (frame, view, code). ``entities`` is the table the codes' bits refer to.
     For motion, ``view`` is 0 and ``frame`` the clip's anchor; ``clip_complete`` says which
-    anchors have a clip (the others' sums are zeros; their masses are real)."""
+    anchors have a clip (the others' sums are zeros; their masses are real).
+
+    ``seal`` records what the atoms were computed from: ``masks_sha256``, the SHA-256 of the
+    ``masks.npz`` the teacher pass partitioned, and ``partition``, per (frame, view) the
+    checksum of the atom codes it computed from those masks (``partition_checksums``). Pool
+    checks both instead of re-deriving every frame's partition from the masks' pixels, so its
+    cost does not grow with the image size."""
 
     entities: list[str]
     frame: np.ndarray  # int32 [N]
@@ -96,18 +102,31 @@ class AtomSums:
     sums: np.ndarray  # float32 [N, D]
     mass: np.ndarray  # float64 [N]
     clip_complete: np.ndarray | None = None  # bool [T] (motion)
+    masks_sha256: str = ""  # the masks.npz these atoms partition ("" in a cache written before it was recorded)
+    partition: np.ndarray | None = None  # uint64 [T, V]: checksum of each (frame, view)'s atom codes
+
+    def seal(self, masks_file: Path, length: int, views: int) -> "AtomSums":
+        """Record the masks file and the partition's checksums (the teacher pass, before saving)."""
+        from ..math.atoms import partition_checksums
+
+        self.masks_sha256 = sha256_file(masks_file)
+        self.partition = partition_checksums(self.frame, self.view, self.code, length, views)
+        return self
 
     def save(self, path: Path) -> None:
         arrays = {"entities": np.array(self.entities, dtype=np.str_), "frame": self.frame, "view": self.view, "code": self.code,
                   "sums": self.sums, "mass": self.mass}
         if self.clip_complete is not None:
             arrays["clip_complete"] = self.clip_complete
+        if self.partition is not None:
+            arrays |= {"masks_sha256": np.array(self.masks_sha256, dtype=np.str_), "partition": self.partition}
         write_npz_atomic(path, arrays, compress=False)
 
     @classmethod
     def load(cls, path: Path) -> "AtomSums":
         z = load_npz(path)
-        return cls([str(e) for e in z["entities"]], z["frame"], z["view"], z["code"], z["sums"], z["mass"], z.get("clip_complete"))
+        return cls([str(e) for e in z["entities"]], z["frame"], z["view"], z["code"], z["sums"], z["mass"], z.get("clip_complete"),
+                    str(np.asarray(z["masks_sha256"]).reshape(-1)[0]) if "masks_sha256" in z else "", z.get("partition"))
 
 
 def read_atoms(unit_dir: Path) -> AtomSums:
@@ -123,6 +142,20 @@ def read_annotation(unit_dir: Path) -> AnnotationRecord:
 
 def read_masks(unit_dir: Path) -> EpisodeMasks:
     return EpisodeMasks.load(unit_dir / MASKS_FILE)
+
+
+def read_mask_entities(unit_dir: Path) -> list[str]:
+    """The entity table of a masks unit, without decompressing its planes."""
+    import zipfile
+
+    from ..atomic import LazyNpz
+
+    try:
+        return [str(e) for e in LazyNpz(unit_dir / MASKS_FILE)["entities"]]
+    except KeyError:
+        return []
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        raise DataError(f"unreadable masks: {type(e).__name__}: {e}", file=str(unit_dir / MASKS_FILE)) from None
 
 
 def relevance_masks(ann: AnnotationRecord, masks: EpisodeMasks, view: str) -> dict[str, np.ndarray]:

@@ -19,13 +19,13 @@ from ..engine import Stage, UnitContext
 from ..errors import DataError
 from ..teachers import geometry_teacher_identity, make_geometry_teacher
 from ..teachers.base import with_resolved_paths
-from .common import ATOMS_FILE, read_masks
+from .common import ATOMS_FILE, MASKS_FILE, read_masks
 from .teacher_pass import episode_atoms, run_teacher
 
 
 class GeometryStage(Stage):
     name = "geometry"
-    version = "2"
+    version = "3"  # 3: atoms.npz records the masks file and the partition checksums it was computed from (pool checks them)
 
     def params(self, config: RunConfig) -> dict[str, Any]:
         p = config.stages.geometry
@@ -64,5 +64,5 @@ class GeometryStage(Stage):
             episode=ep.episode_index,
             what="geometry teacher features",
         )
-        res.save(ctx.out_dir / ATOMS_FILE)
+        res.seal(ctx.upstream["masks"] / MASKS_FILE, T, len(views)).save(ctx.out_dir / ATOMS_FILE)
         return {"atoms": int(len(res.code)), "atoms_per_frame_view": round(len(res.code) / max(1, T * len(views)), 3)}

@@ -19,13 +19,13 @@ from ..engine import Stage, UnitContext
 from ..math.schedule import clip_complete, clip_frames
 from ..teachers import make_motion_teacher, motion_teacher_identity
 from ..teachers.base import with_resolved_paths
-from .common import ATOMS_FILE, AtomSums, read_masks
+from .common import ATOMS_FILE, MASKS_FILE, AtomSums, read_masks
 from .teacher_pass import episode_atoms, run_teacher
 
 
 class MotionStage(Stage):
     name = "motion"
-    version = "2"
+    version = "3"  # 3: atoms.npz records the masks file and the partition checksums it was computed from (pool checks them)
 
     def params(self, config: RunConfig) -> dict[str, Any]:
         p = config.stages.motion
@@ -61,7 +61,7 @@ class MotionStage(Stage):
             expand=lambda f: f[None, None],  # [P, D] -> [B=1, V=1, P, D]
         )
         res = _with_incomplete_anchors(res, atoms, complete, teacher.dim)
-        res.save(ctx.out_dir / ATOMS_FILE)
+        res.seal(ctx.upstream["masks"] / MASKS_FILE, T, 1).save(ctx.out_dir / ATOMS_FILE)
         return {"clips": int(complete.sum()), "atoms": int(len(res.code))}
 
 

@@ -3,7 +3,10 @@ and the annotation (SPEC 3, 5, 6). Cheap: a boundary edit or a review costs only
 
 For each frame and scope the relevance entities give a bit set; the union's numerator and
 mass are the sums over the atoms whose code meets it (every atom for ``full``). Checks that
-the atom table matches the masks and that the annotation names only entities that have masks.
+the atom table is the one the teacher pass computed from these masks (the masks file's
+SHA-256 and per-(frame, view) checksums of the atom codes, recorded by the teacher pass: no
+mask pixel is read, so the cost does not grow with the image size) and that the annotation
+names only entities that have masks.
 Writes ``geometry.npz`` and ``motion.npz`` (raw float32 targets, validity, masses, per-episode
 moments for ``stats``), the format the release reads.
 """
@@ -18,11 +21,12 @@ from ..atomic import write_npz_atomic
 from ..config import RunConfig
 from ..engine import Stage, UnitContext
 from ..errors import DataError
-from ..math.atoms import entity_bits, select_atoms, sum_atoms
+from ..hashing import sha256_file
+from ..math.atoms import entity_bits, partition_checksums, select_atoms, sum_atoms
 from ..math.pooling import geometry_target_from_sums, motion_target_from_sums
 from ..math.schedule import clip_frames, subtask_of_frames
 from ..math.stats import Moments
-from .common import SCOPES, AtomSums, read_annotation, read_atoms, read_masks
+from .common import MASKS_FILE, SCOPES, AtomSums, read_annotation, read_atoms, read_mask_entities
 
 OUTPUTS = {"geometry": "geometry.npz", "motion": "motion.npz"}
 
@@ -40,11 +44,11 @@ class PoolStage(Stage):
         assert ep is not None
         T, epi = ep.length, ep.episode_index
         ann = read_annotation(ctx.upstream["annotate"])
-        masks = read_masks(ctx.upstream["masks"])
+        masks = MasksRef(ctx.upstream["masks"])
         geo, mot = read_atoms(ctx.upstream["geometry"]), read_atoms(ctx.upstream["motion"])
         views = ctx.params["geometry_views"]
-        check_atoms(geo, masks, views, epi, "geometry")
-        check_atoms(mot, masks, [ctx.params["motion_view"]], epi, "motion")
+        check_atoms(geo, masks, views, T, epi, "geometry")
+        check_atoms(mot, masks, [ctx.params["motion_view"]], T, epi, "motion")
         bits = scope_bits(ann, masks.entities, T, epi)
         summary: dict[str, Any] = {}
 
@@ -106,24 +110,53 @@ def scope_bits(ann, table: list[str], T: int, episode: int) -> dict[str, np.ndar
     return {"subtask": sub_bits, "task": np.full(T, task_bits, np.int64), "full": np.full(T, -1, np.int64)}
 
 
-def check_atoms(atoms: AtomSums, masks, views: list[str], episode: int, branch: str) -> None:
-    """The cached atom table must be the masks' partition (same entity table, same atoms per
-    frame and view) and finite: a stale or damaged cache is a named error, never a target."""
+class MasksRef:
+    """What pool needs of the masks unit: its entity table and its file's SHA-256 (never the planes)."""
+
+    def __init__(self, unit_dir) -> None:
+        self.path = unit_dir / MASKS_FILE
+        self.entities = read_mask_entities(unit_dir)
+        self._sha256: str | None = None
+
+    @property
+    def sha256(self) -> str:
+        if self._sha256 is None:
+            self._sha256 = sha256_file(self.path)
+        return self._sha256
+
+
+def check_atoms(atoms: AtomSums, masks: MasksRef, views: list[str], length: int, episode: int, branch: str) -> None:
+    """The cached atom table must be the masks' partition (made from this masks file, with the
+    same entity table, every (frame, view)'s codes matching the checksum the teacher pass
+    recorded) and finite: a stale or damaged cache is a named error, never a target."""
     if atoms.entities != masks.entities:
         raise DataError(f"the {branch} cache was made for entities {atoms.entities}, the masks have {masks.entities}", episode=episode, field=branch)
+    if atoms.partition is None or not atoms.masks_sha256:
+        raise DataError(f"the {branch} cache does not record which masks it was computed from (written by an older focal-prep); "
+                        f"re-run the {branch} stage", episode=episode, field=branch)
+    if atoms.masks_sha256 != masks.sha256:
+        raise DataError(f"the {branch} cache was computed from other masks (masks.npz SHA-256 {atoms.masks_sha256[:12]}, now {masks.sha256[:12]}): "
+                        f"stale cache", episode=episode, field=branch)
     bad = ~np.isfinite(atoms.sums).all(axis=1) | ~np.isfinite(atoms.mass)
     if bad.any():
         raise DataError(f"the {branch} cache holds NaN or Inf sums", episode=episode, frame=int(atoms.frame[np.nonzero(bad)[0][0]]), field=branch)
+    V = len(views)
+    if atoms.partition.shape != (length, V):
+        raise DataError(f"the {branch} cache's checksums cover {atoms.partition.shape} (frames, views), the episode has ({length}, {V}) (damaged cache)",
+                        episode=episode, field=branch)
+    in_range = (atoms.frame >= 0) & (atoms.frame < length) & (atoms.view >= 0) & (atoms.view < V)
+    if not in_range.all():
+        j = int(np.argmin(in_range))
+        raise DataError(f"the {branch} cache has a row for frame {int(atoms.frame[j])}, view {int(atoms.view[j])} outside the episode (damaged cache)",
+                        episode=episode, field=branch)
     for vi, v in enumerate(views):
-        sel = atoms.view == vi
-        f, c = atoms.frame[sel], atoms.code[sel]
+        f = atoms.frame[atoms.view == vi]
         if f.size and np.any(np.diff(f) < 0):
             raise DataError(f"the {branch} cache's rows are not ordered by frame (damaged cache)", episode=episode, field=v)
-        lo = np.searchsorted(f, np.arange(masks.length), "left")
-        hi = np.searchsorted(f, np.arange(masks.length), "right")
-        for t in range(masks.length):
-            cached = c[lo[t]:hi[t]]
-            now = np.unique(masks.frame_codes(v, t))
-            if not np.array_equal(np.sort(cached), now):
-                raise DataError(f"the {branch} cache's atoms {cached.tolist()} do not match the masks' atoms {now.tolist()} (stale or damaged cache)",
-                                episode=episode, frame=t, field=v)
+    now = partition_checksums(atoms.frame, atoms.view, atoms.code, length, V)
+    wrong = np.argwhere(now != atoms.partition)
+    if wrong.size:
+        t, vi = (int(x) for x in wrong[0])
+        cached = atoms.code[(atoms.frame == t) & (atoms.view == vi)]
+        raise DataError(f"the {branch} cache's atoms {cached.tolist()} do not match the masks' atoms (the checksum its teacher pass recorded "
+                        f"from the masks differs: damaged cache)", episode=episode, frame=t, field=views[vi])

@@ -4,6 +4,12 @@ error at the frames' acquisition stamps vs at the ideal grid times under camera 
 kept at the end of a 20 s recording with jitter around its last frame.
 
     python benchmarks/mcap_convert.py [--no-encode]
+    python benchmarks/mcap_convert.py --memory [30 150 300] [--baseline-src DIR] [--vcodec h264]
+
+``--memory``: peak RSS of ``focal-prep convert`` (one fresh process per recording, the whole
+conversion: read, align, encode with lerobot) for ROS 1 bags written with rosbags of one
+640x480 JPEG camera at 10 Hz + 100 Hz joint states, of the given durations (s); with
+``--baseline-src`` also with another checkout's code on the same recordings.
 
 Ground truth: joint j at true time t is sin(0.7 t + j) (up to 0.7 rad/s), sampled at 100 Hz.
 """
@@ -19,7 +25,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+if not __import__("os").environ.get("PYTHONPATH"):  # a child measuring another checkout gets it through PYTHONPATH
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from focal_prep.config import load_mcap_config  # noqa: E402
 from focal_prep.convert.mcap import align_recording, convert_mcap  # noqa: E402
@@ -99,10 +106,58 @@ def grid_end(d: Path) -> None:
               f"the old floor((last - first) * fps + 1e-6) + 1 rule: {int(np.floor(span * 10 + 1e-6)) + 1}")
 
 
+def memory(d: Path, durations: list[float], baseline: Path | None, vcodec: str) -> None:
+    import json
+    import os
+    import subprocess
+
+    from tests.bag_writers import write_ros1
+
+    print(f"peak RSS of one `focal-prep convert` process (ROS 1 bag written with rosbags: 640x480 JPEG at 10 Hz + 100 Hz joint states; vcodec {vcodec}):")
+    print(f"{'recording':>10} {'frames':>7} {'bag MB':>7} {'code':>9} {'peak RSS MB':>12} {'seconds':>8}")
+    srcs = {"this": Path(__file__).resolve().parents[1]} | ({"baseline": baseline} if baseline else {})
+    for dur in durations:
+        rec = write_ros1(d / f"mem{dur:g}" / "ep.bag", duration=dur, size=(640, 480), latency=0.035, jitter=0.005)
+        for code, src in srcs.items():
+            out = d / f"mem{dur:g}-{code}"
+            cfg = d / f"mem{dur:g}-{code}.yaml"
+            cfg.write_text(yaml.safe_dump({
+                "recordings": str(rec), "output": str(out), "fps": 10, "task": "t", "vcodec": vcodec,
+                "cameras": {"image": {"topic": "/camera/image/compressed", "info_topic": "/camera/camera_info"}},
+                "state": {"topic": "/joint_states", "joints": JOINTS}, "gripper": {"topic": "/joint_states", "joints": [FINGER]}}))
+            r = subprocess.run([sys.executable, __file__, "--convert-child", str(cfg)], capture_output=True, text=True,
+                               env={**os.environ, "PYTHONPATH": str(src), "HF_HUB_OFFLINE": "1"})
+            if r.returncode:
+                print(f"{dur:>9g}s conversion with {code} failed: {r.stderr[-2000:]}")
+                continue
+            m = json.loads(r.stdout.strip().splitlines()[-1])
+            print(f"{dur:>9g}s {m['frames']:>7} {_size(rec):>7.1f} {code:>9} {m['peak_rss_mb']:>12.0f} {m['seconds']:>8.1f}", flush=True)
+            subprocess.run(["rm", "-rf", str(out), str(out) + ".aligned"])
+
+
+def convert_child(cfg_path: str) -> None:
+    import json
+    import resource
+
+    t0 = time.perf_counter()
+    cfg = load_mcap_config(cfg_path)
+    res = convert_mcap(cfg)
+    assert res["episodes"] == 1, res
+    frames = res["recordings"][0]["report"]["alignment"]["kept"]
+    print(json.dumps({"frames": frames, "seconds": time.perf_counter() - t0, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--no-encode", action="store_true", help="skip the full conversion (LeRobot video encode)")
+    ap.add_argument("--memory", nargs="*", type=float, help="peak RSS of conversions of recordings of these durations (s)")
+    ap.add_argument("--baseline-src", type=Path, help="--memory: also with the focal_prep of this checkout")
+    ap.add_argument("--vcodec", default="libsvtav1")
     args = ap.parse_args()
+    if args.memory is not None:
+        with tempfile.TemporaryDirectory() as d:
+            memory(Path(d), args.memory or [30, 150, 300], args.baseline_src, args.vcodec)
+        return
     with tempfile.TemporaryDirectory() as d:
         d = Path(d)
         stamp_error(d)
@@ -111,4 +166,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    if len(sys.argv) > 2 and sys.argv[1] == "--convert-child":
+        convert_child(sys.argv[2])
+    else:
+        main()

@@ -8,6 +8,7 @@ backend that needs an API key names the *environment variable* that holds it.
 
 from __future__ import annotations
 
+import math
 import re
 from pathlib import Path
 from typing import Annotated, Any, ClassVar, Literal
@@ -521,7 +522,7 @@ class McapConvertConfig(FileConfig):
     recordings: Path = Field(description="An .mcap or .bag file or a rosbag2 folder (one episode each), or a folder of them.")
     output: Path = Field(description="LeRobot v3.0 dataset folder to write (rewritten when recordings change).")
     repo_id: str = "local/mcap"
-    fps: float = Field(10, gt=0)
+    fps: int = Field(10, description="frame rate of the written dataset, a whole number of frames per second (LeRobot 0.6 stores an integer fps)")
     task: str | dict[str, str] = Field(description="Task text, or recording file stem -> task text.")
     cameras: dict[str, CameraTopic] = Field(min_length=1, description="view key -> topics (the first is the time reference)")
     state: JointsSignal
@@ -534,6 +535,26 @@ class McapConvertConfig(FileConfig):
     max_dropped_fraction: float = Field(0.2, ge=0, le=1, description="more dropped frames than this flags the recording")
     max_camera_skew_s: float = Field(0.02, gt=0, description="frames whose cameras' acquisition times differ by more are flagged in the report")
     vcodec: str = Field("libsvtav1", description="video codec of the written dataset (lerobot's RGBEncoderConfig.vcodec, e.g. h264)")
+
+    @field_validator("fps", mode="before")
+    @classmethod
+    def _fps(cls, v: Any) -> Any:
+        """A rate LeRobot stores exactly, refused here (before any recording is read) otherwise.
+
+        LeRobot 0.6 declares ``fps`` an integer: ``meta/info.json``, its video streams (time base
+        1/fps, ``video.fps`` from the stream's integer rate) and its timestamps ``i / fps``. A
+        fractional rate was rounded there (7.5 -> 8: a silent 6.7 % time warp); below 1 it fails
+        after the whole recording has been decoded."""
+        if isinstance(v, bool):
+            raise ValueError(f"fps must be a number of frames per second, not {v}")
+        if not isinstance(v, (int, float)):
+            return v  # pydantic's own type error
+        if not math.isfinite(v) or v < 1 or v != int(v):
+            near = sorted({max(1, math.floor(v)), max(1, math.ceil(v))}) if math.isfinite(v) else [10]
+            raise ValueError(f"fps {v} cannot be stored: LeRobot 0.6 datasets have an integer frame rate of at least 1 "
+                             f"(meta/info.json fps, the video streams' rate, timestamps i/fps); use {' or '.join(map(str, near))}, "
+                             f"or a rate your cameras divide evenly")
+        return int(v)
 
 
 def load_mcap_config(path: str | Path) -> McapConvertConfig:

@@ -73,7 +73,7 @@ def test_raw_images(tmp_path, encoding):
     rec = write_ros2(tmp_path / "rec" / "raw.mcap", duration=1.0, raw=encoding)
     cfg = load_mcap_config(config(tmp_path, rec, cameras={"image": {"topic": "/camera/image_raw"}}))
     out = align_recording(rec, cfg)
-    img = out["arrays"]["image|image"][3]
+    img = out["frames"].array("image")[3]
     from .mcap_writers import image
 
     k = frame_index_of(img)
@@ -87,7 +87,7 @@ def test_foxglove_protobuf_images(tmp_path):
     rec = write_ros2(tmp_path / "rec" / "fox.mcap", duration=1.0, protobuf_images=True)
     cfg = load_mcap_config(config(tmp_path, rec, cameras={"image": {"topic": "/camera/image/foxglove", "info_topic": "/camera/calibration"}}))
     out = align_recording(rec, cfg)
-    assert out["arrays"]["image|image"].shape[1:] == (48, 64, 3)
+    assert out["frames"].array("image").shape[1:] == (48, 64, 3)
     assert out["camera_info"]["image"]["K"] == K and out["camera_info"]["image"]["source_type"] == "foxglove.CameraCalibration"
     assert out["report"]["alignment"]["dropped"] == 0
 
@@ -99,7 +99,7 @@ def test_out_of_log_order_messages(tmp_path):
     b = align_recording(ref, load_mcap_config(config(tmp_path, ref)))
     assert a["report"]["out_of_order_messages"] > 0
     assert np.array_equal(a["arrays"]["state"], b["arrays"]["state"])
-    assert np.array_equal(a["arrays"]["image|image"], b["arrays"]["image|image"])
+    assert np.array_equal(a["frames"].array("image"), b["frames"].array("image"))
 
 
 def test_bad_recordings_are_flagged_and_never_stop_the_others(tmp_path):
@@ -136,8 +136,8 @@ def test_stale_frames_are_dropped_and_counted(tmp_path, monkeypatch):
 
     real = M.read_recording
 
-    def cut(path, topics):
-        st = real(path, topics)
+    def cut(path, topics, *args):
+        st = real(path, topics, *args)
         st.samples["/joint_states"] = [s for s in st.samples["/joint_states"] if s.log_time < 1002.0]
         return st
 
@@ -224,7 +224,7 @@ def test_multi_camera_skew_per_frame_is_reported_and_flagged(tmp_path):
     assert per[5] == pytest.approx(0.025, abs=1e-6) and per[6] == pytest.approx(-0.03, abs=1e-6)
     assert skew["flagged_frames"] == [5, 6] and skew["max_s"] == pytest.approx(0.03, abs=1e-6)
     assert np.abs(np.delete(per, [5, 6])).max() < 1e-6
-    picked = [frame_index_of(f) for f in out["arrays"]["image|wrist"]]
+    picked = [frame_index_of(f) for f in out["frames"].array("wrist")]
     assert picked == [k for k in range(20) if k != 12]  # the wrist frame of the same instant
 
 
@@ -261,3 +261,37 @@ def test_third_party_output_goes_to_a_log_file_unless_verbose(tmp_path, capfd):
         tc.removeHandler(h)
         _setup_logging(0)
     assert [r.getMessage()[:14] for r in seen] == ["something else", "Could not load"]
+
+
+@pytest.mark.parametrize("fps", [7.5, 0.4, 0])
+def test_an_fps_lerobot_cannot_store_is_refused_before_any_recording_is_read(tmp_path, monkeypatch, fps):
+    """LeRobot 0.6 stores an integer fps (info.json, the videos' rate, timestamps i/fps): 7.5 was
+    rounded to 8 there (a 6.7 % time warp), 0.4 crashed after decoding everything."""
+    from focal_prep.cli import main
+    from focal_prep.convert import mcap as M
+    from focal_prep.errors import ConfigError
+
+    rec = write_ros2(tmp_path / "rec" / "a.mcap", duration=1.0)
+    monkeypatch.setattr(M, "_read_streams", lambda *a, **k: pytest.fail("a recording was read"))
+    with pytest.raises(ConfigError, match=rf"fps: .*fps {fps} cannot be stored: LeRobot 0.6 datasets have an integer frame rate"):
+        load_mcap_config(config(tmp_path, rec, fps=fps))
+    assert main(["convert", "mcap", str(config(tmp_path, rec, fps=fps))]) == 2
+    assert not (tmp_path / "lerobot").exists() and not (tmp_path / "lerobot.aligned").exists()
+    assert load_mcap_config(config(tmp_path, rec, fps=15.0)).fps == 15  # a whole number written as a float is that integer
+
+
+def test_frames_are_stored_as_recorded_and_read_one_at_a_time(tmp_path):
+    """The second read copies each picked frame's JPEG bytes (not decoded pixels) to the store,
+    once per message even when two slots pick it; the writer decodes them one frame at a time."""
+    from focal_prep.convert.frames import COMPRESSED
+
+    rec = write_ros2(tmp_path / "rec" / "a.mcap", duration=2.0, jitter=0.0)
+    out = align_recording(rec, load_mcap_config(config(tmp_path, rec)), frames_path=tmp_path / "a.frames")
+    fr, a = out["frames"], out["arrays"]
+    n = len(a["state"])
+    assert len(fr) == n and set(a["frames|image|kind"].tolist()) == {COMPRESSED}
+    sizes = dict(zip(a["frames|image|offset"].tolist(), a["frames|image|length"].tolist()))
+    assert (tmp_path / "a.frames").stat().st_size == sum(sizes.values())  # each message once
+    assert (tmp_path / "a.frames").stat().st_size < n * 48 * 64 * 3  # compressed, not pixels
+    picked = [frame_index_of(f["image"]) for f in fr.iter(["image"])]
+    assert picked == list(range(picked[0], picked[0] + n))

@@ -27,8 +27,9 @@ def test_ros1_and_sqlite_bags_align_exactly_like_mcap(tmp_path):
     for fmt, p in paths.items():
         out = align_recording(p, cfg)
         assert out["report"]["format"] == fmt
-        for k in ("state", "actions", "acquisition_time", "image|image"):
+        for k in ("state", "actions", "acquisition_time"):
             assert np.array_equal(out["arrays"][k], ref["arrays"][k]), (fmt, k)
+        assert np.array_equal(out["frames"].array("image"), ref["frames"].array("image")), fmt
         assert np.abs(out["arrays"]["state"][:, :7] - q(out["arrays"]["acquisition_time"])).max() < 1e-5
         assert out["camera_info"]["image"]["K"] == K  # ROS 1 CameraInfo says K, ROS 2 k
     res = convert_mcap(cfg)

@@ -5,8 +5,13 @@ One recording (an .mcap file, a ROS 1 .bag file or a rosbag2 folder) is one epis
 is read with the mcap readers (ROS 2 and protobuf decoders), ROS 1 bags and rosbag2 sqlite
 with rosbags (``rosbags_reader.py``); messages are ordered by the configured clock, aligned
 on a fixed-fps grid (``align.py``) and written with lerobot's own writer. Recordings are
-never modified. Third-party output (lerobot's warnings, the video encoder's logs) goes to
-``<output>.aligned/convert.log`` unless asked to show it.
+never modified.
+
+Memory does not grow with a recording's length: a first read keeps only timestamps (and the
+small joint-state vectors), the alignment picks one message per grid slot and camera, a
+second read copies just those messages' image payloads to disk (``frames.py``), and the
+writer decodes them one frame at a time. Third-party output (lerobot's warnings, the video
+encoder's logs) goes to ``<output>.aligned/convert.log`` unless asked to show it.
 
 A recording that cannot be used (missing topic, clock jump, too many dropped frames, an
 unreadable file) is flagged with its reason and skipped; it never stops the others. A
@@ -22,64 +27,77 @@ import logging
 import os
 import shutil
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 
-from ..atomic import LazyNpz, write_json_atomic, write_npz_atomic
+from ..atomic import load_npz, write_json_atomic, write_npz_atomic
 from ..config import McapConvertConfig
 from ..errors import ConfigError, DataError
 from ..hashing import sha256_file
 from .align import AlignReport, hold, interpolate, make_grid, nearest, stats
-from .mcap_messages import (CAMERA_INFO_TYPES, IMAGE_TYPES, JOINT_STATE_TYPES, Sample, Streams, camera_info, decode_image,
-                            header_stamp, joint_vector)
-from .rosbags_reader import RecordingBusy, read_bag, rosbag2_storage
+from .frames import Frames, FrameWriter
+from .mcap_messages import (CAMERA_INFO_TYPES, IMAGE_TYPES, JOINT_STATE_TYPES, Sample, Streams, camera_info, header_stamp, image_payload,
+                            joint_values, joint_vector)
+from .rosbags_reader import RecordingBusy, iter_bag, read_bag, rosbag2_storage
 
 log = logging.getLogger("focal_prep")
-CACHE_VERSION = "2"
+CACHE_VERSION = "3"  # 3: frames stored as recorded beside the arrays (streamed conversion)
 STATE_FILE = "focal_prep_convert.json"
 
 
-def read_recording(path: Path, topics: list[str]) -> Streams:
-    """Every message of the wanted topics, decoded, in arrival (log-time) order.
+def read_recording(path: Path, topics: list[str], keep=None) -> Streams:
+    """Every message of the wanted topics of one MCAP file, in arrival (log-time) order;
+    ``keep(topic, message, seq)`` is what a sample holds of each (default: the decoded message).
 
     Reads through the summary (counting messages stored out of log-time order); a recording
     without a summary section (a killed recorder) is streamed from its start instead and
-    read up to where it breaks, which is reported."""
+    read up to where it breaks, which is reported. ``seeking`` records which, so that a
+    second read finds the same messages."""
     try:
-        return _read(path, topics, seeking=True)
+        return _read(path, topics, True, keep)
     except Exception as first:  # no usable summary: stream from the start
-        out = _read(path, topics, seeking=False)
+        out = _read(path, topics, False, keep)
         out.truncated = out.truncated or f"no summary section ({type(first).__name__}: {first})"
         return out
 
 
-def _read(path: Path, topics: list[str], seeking: bool) -> Streams:
+def _iter_mcap(path: Path, topics: list[str], seeking: bool, schemas: dict[str, str], broke: list[str] | None = None) -> Iterator[tuple[str, float, Any]]:
+    """(topic, log time s, decoded message) in storage order. Streaming (``seeking`` False), a
+    read error ends the iteration and is appended to ``broke``; seeking, it is raised."""
     from mcap.reader import NonSeekingReader, make_reader
     from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoder
     from mcap_ros2.decoder import DecoderFactory as Ros2Decoder
 
-    out = Streams({t: [] for t in topics})
-    last_log = -np.inf
     decoders = [Ros2Decoder(), ProtobufDecoder()]
     with open(path, "rb") as f:
-        if seeking:
-            it = make_reader(f, decoder_factories=decoders).iter_decoded_messages(topics=topics, log_time_order=False)
-        else:
-            it = NonSeekingReader(f, decoder_factories=decoders).iter_decoded_messages(topics=topics, log_time_order=False)
+        reader = make_reader(f, decoder_factories=decoders) if seeking else NonSeekingReader(f, decoder_factories=decoders)
+        it = reader.iter_decoded_messages(topics=topics, log_time_order=False)
         try:
             for schema, channel, message, decoded in it:
-                lt = message.log_time * 1e-9
-                if lt < last_log:
-                    out.out_of_order += 1
-                last_log = max(last_log, lt)
-                out.schemas[channel.topic] = schema.name if schema else ""
-                out.samples[channel.topic].append(Sample(lt, header_stamp(decoded), decoded))
+                schemas[channel.topic] = schema.name if schema else ""
+                yield channel.topic, message.log_time * 1e-9, decoded
         except Exception as e:
-            if seeking:
+            if seeking or broke is None:
                 raise
-            last = max((s.log_time for v in out.samples.values() for s in v), default=None)
-            out.truncated = f"{type(e).__name__}: {e}" + (f" (after log time {last:.3f}s)" if last is not None else "")
+            broke.append(f"{type(e).__name__}: {e}")
+
+
+def _read(path: Path, topics: list[str], seeking: bool, keep=None) -> Streams:
+    out = Streams({t: [] for t in topics})
+    out.seeking = [seeking]
+    last_log = -np.inf
+    seq = dict.fromkeys(topics, 0)
+    broke: list[str] = []
+    for topic, lt, decoded in _iter_mcap(path, topics, seeking, out.schemas, broke):
+        if lt < last_log:
+            out.out_of_order += 1
+        last_log = max(last_log, lt)
+        out.samples[topic].append(Sample(lt, header_stamp(decoded), keep(topic, decoded, seq[topic]) if keep else decoded, seq[topic]))
+        seq[topic] += 1
+    if broke:
+        last = max((s.log_time for v in out.samples.values() for s in v), default=None)
+        out.truncated = broke[0] + (f" (after log time {last:.3f}s)" if last is not None else "")
     for v in out.samples.values():  # arrival order (stable for equal log times)
         v.sort(key=lambda s: s.log_time)
     return out
@@ -106,27 +124,48 @@ def _recording_format(path: Path) -> str:
     return {".mcap": "mcap", ".bag": "ros1 bag"}.get(path.suffix, path.suffix)
 
 
-def _read_streams(path: Path, topics: list[str]) -> Streams:
+def _read_streams(path: Path, topics: list[str], keep=None) -> Streams:
     """MCAP files (also inside rosbag2 folders) through the mcap readers; ROS 1 bags and
     rosbag2 sqlite folders through rosbags."""
     if path.is_dir():
         storage, files = rosbag2_storage(path)
         if storage != "mcap":
-            return read_bag(path, topics)
+            return read_bag(path, topics, keep)
         out = Streams({t: [] for t in topics})
+        offset = dict.fromkeys(topics, 0)
         for f in files:  # a split rosbag2 recording: its files in order
-            part = read_recording(f, topics)
+            part = read_recording(f, topics, keep)
             for t in topics:
+                for smp in part.samples[t]:
+                    smp.seq += offset[t]
+                offset[t] += len(part.samples[t])
                 out.samples[t] += part.samples[t]
             out.schemas |= part.schemas
             out.out_of_order += part.out_of_order
+            out.seeking += part.seeking
             out.truncated = out.truncated or (f"{f.name}: {part.truncated}" if part.truncated else None)
         for v in out.samples.values():
             v.sort(key=lambda s: s.log_time)
         return out
     if path.suffix == ".bag":
-        return read_bag(path, topics)
-    return read_recording(path, topics)
+        return read_bag(path, topics, keep)
+    return read_recording(path, topics, keep)
+
+
+def _iter_messages(path: Path, topics: list[str], seeking: list[bool]) -> Iterator[tuple[str, float, Any, str]]:
+    """The second read: (topic, log time, decoded message, message type) in the order of the
+    first one (``Streams.seeking`` says how each MCAP file was read)."""
+    schemas: dict[str, str] = {}
+    if path.is_dir():
+        storage, files = rosbag2_storage(path)
+        parts = [iter_bag(path, topics, schemas)] if storage != "mcap" else [_iter_mcap(f, topics, s, schemas, []) for f, s in zip(files, seeking)]
+    elif path.suffix == ".bag":
+        parts = [iter_bag(path, topics, schemas)]
+    else:
+        parts = [_iter_mcap(path, topics, seeking[0] if seeking else True, schemas, [])]
+    for part in parts:
+        for topic, lt, msg in part:
+            yield topic, lt, msg, schemas.get(topic, "")
 
 
 def _check_types(st: Streams, cfg: McapConvertConfig, path: Path) -> None:
@@ -162,11 +201,32 @@ def _joint_series(st: Streams, sig: Any, clock: str, path: Path) -> tuple[np.nda
     return t[keep], np.stack([vecs[i] for i in keep]), fb
 
 
-def align_recording(path: Path, cfg: McapConvertConfig) -> dict[str, Any]:
-    """Decode and align one recording. Returns arrays and a report, or raises DataError.
+def _keeper(cfg: McapConvertConfig):
+    """What the first read keeps of each message: nothing of an image (its pixels are read
+    on the second pass), the first camera info, the joint values of a joint state."""
+    images = {c.topic for c in cfg.cameras.values()}
+    infos = {c.info_topic for c in cfg.cameras.values() if c.info_topic}
+
+    def keep(topic: str, msg: Any, seq: int) -> Any:
+        if topic in images:
+            return None
+        if topic in infos:
+            return msg if seq == 0 else None
+        try:
+            return joint_values(msg)
+        except Exception:  # not a joint state: _check_types names the topic's type
+            return None
+
+    return keep
+
+
+def align_recording(path: Path, cfg: McapConvertConfig, frames_path: Path | None = None) -> dict[str, Any]:
+    """Align one recording and store its chosen frames. Returns arrays, a report, the camera
+    infos and ``frames`` (a ``Frames`` reader of the store), or raises DataError.
 
     Each kept slot describes the instant its reference frame was acquired: every other
-    signal is sampled at that acquisition time (see ``align.py``)."""
+    signal is sampled at that acquisition time (see ``align.py``). The frames go to
+    ``frames_path`` (a temporary file when None), never into memory all at once."""
     cams = cfg.cameras
     ref = cfg.reference or next(iter(cams))
     if ref not in cams:
@@ -174,7 +234,7 @@ def align_recording(path: Path, cfg: McapConvertConfig) -> dict[str, Any]:
     topics = sorted({c.topic for c in cams.values()} | {c.info_topic for c in cams.values() if c.info_topic}
                     | {sig.topic for _, sig, _ in _signals(cfg)})
     try:
-        st = _read_streams(path, topics)
+        st = _read_streams(path, topics, _keeper(cfg))
     except DataError:
         raise
     except Exception as e:  # any reader failure is a bad recording: named, and the others go on
@@ -240,22 +300,19 @@ def align_recording(path: Path, cfg: McapConvertConfig) -> dict[str, Any]:
             gap = np.where(h_ok, age, 0.0)
         signals[name] = {"topic": sig.topic, "kind": kind, "clock_fallbacks": fb, "stale": stale, "sample_gap_s": gap}
 
-    # decode the chosen camera frames; an undecodable frame drops its slot
-    frames: dict[str, list[np.ndarray | None]] = {}
-    for view, c in cams.items():
-        samples = st.samples[c.topic]
-        imgs: list[np.ndarray | None] = []
-        for gi, j in enumerate(picks[view]):
-            if not ok[gi]:
-                imgs.append(None)
-                continue
-            try:
-                imgs.append(decode_image(st.schemas[c.topic], samples[j].value))
-            except ValueError as e:
-                ok[gi] = False
-                why[gi] = f"{view}: {e} (topic {c.topic}, log time {samples[j].log_time:.3f}s)"
-                imgs.append(None)
-        frames[view] = imgs
+    # the second read: store the chosen frames; an undecodable frame drops its slot
+    tmp_frames = frames_path is None
+    if tmp_frames:
+        import tempfile
+
+        fd, name = tempfile.mkstemp(suffix=".frames")
+        os.close(fd)
+        frames_path = Path(name)
+    try:
+        writer = _store_frames(path, cfg, st, picks, ok, why, frames_path)
+    except BaseException:
+        frames_path.unlink(missing_ok=True)
+        raise
     kept = np.nonzero(ok)[0]
     areport = AlignReport(grid=len(grid), kept=int(len(kept)))
     for view in cams:
@@ -264,18 +321,22 @@ def align_recording(path: Path, cfg: McapConvertConfig) -> dict[str, Any]:
     areport.dropped = [(float(grid[i] - grid[0]), str(why[i])) for i in np.nonzero(~ok)[0]]
     report["alignment"] = areport.to_json()
     report["grid_t0"] = float(grid[0])
-    if len(kept) == 0:
-        raise DataError("no grid frame has every signal", file=str(path))
-    report |= _timing_report(cfg, ref, grid[kept], acq[kept], {v: cam_times[v][kept] for v in cams},
-                             values["state"][kept], state_at_grid[kept] if state_at_grid is not None else None,
-                             {n: s | {"sample_gap_s": stats(s["sample_gap_s"][kept])} for n, s in signals.items()})
-    if len(areport.dropped) > cfg.max_dropped_fraction * len(grid):
-        raise DataError(f"{len(areport.dropped)} of {len(grid)} frames dropped (max_dropped_fraction {cfg.max_dropped_fraction}); first: {areport.dropped[0][1]}", file=str(path))
-    shapes = {v: frames[v][kept[0]].shape for v in cams}  # type: ignore[union-attr]
-    for v in cams:
-        bad = [int(i) for i in kept if frames[v][i].shape != shapes[v]]  # type: ignore[union-attr]
-        if bad:
-            raise DataError(f"camera {v} changes image size at frame {bad[0]}", file=str(path), field=cams[v].topic)
+    try:
+        if len(kept) == 0:
+            raise DataError("no grid frame has every signal", file=str(path))
+        report |= _timing_report(cfg, ref, grid[kept], acq[kept], {v: cam_times[v][kept] for v in cams},
+                                 values["state"][kept], state_at_grid[kept] if state_at_grid is not None else None,
+                                 {n: s | {"sample_gap_s": stats(s["sample_gap_s"][kept])} for n, s in signals.items()})
+        if len(areport.dropped) > cfg.max_dropped_fraction * len(grid):
+            raise DataError(f"{len(areport.dropped)} of {len(grid)} frames dropped (max_dropped_fraction {cfg.max_dropped_fraction}); first: {areport.dropped[0][1]}", file=str(path))
+        for v in cams:
+            shapes = writer.index[v]["shape"][kept]
+            bad = np.nonzero((shapes != shapes[0]).any(axis=1))[0]
+            if bad.size:
+                raise DataError(f"camera {v} changes image size at frame {int(bad[0])}", file=str(path), field=cams[v].topic)
+    except BaseException:
+        frames_path.unlink(missing_ok=True)
+        raise
     state = values["state"]
     if "gripper" in values:
         state = np.concatenate([state, values["gripper"]], axis=1)
@@ -287,12 +348,58 @@ def align_recording(path: Path, cfg: McapConvertConfig) -> dict[str, Any]:
     infos = {}
     for v, c in cams.items():
         if c.info_topic:
-            s0 = st.samples[c.info_topic][0]
+            s0 = min((s for s in st.samples[c.info_topic] if s.value is not None), key=lambda s: s.seq)
             infos[v] = camera_info(st.schemas[c.info_topic], s0.value)
-    arrays = {f"image|{v}": np.stack([frames[v][i] for i in kept]) for v in cams}  # type: ignore[misc]
+    arrays = writer.arrays(kept)
     arrays |= {"state": state_k, "actions": act, "grid_time": (grid[kept] - grid[0]).astype(np.float64),
                "acquisition_time": acq[kept].astype(np.float64)}
-    return {"arrays": arrays, "report": report, "camera_info": infos}
+    return {"arrays": arrays, "report": report, "camera_info": infos, "frames": Frames(frames_path, arrays, owned=tmp_frames)}
+
+
+def _store_frames(path: Path, cfg: McapConvertConfig, st: Streams, picks: dict[str, np.ndarray], ok: np.ndarray, why: np.ndarray,
+                  out: Path) -> FrameWriter:
+    """Read the recording again and copy the payload of each kept slot's chosen frame per
+    camera into ``out``; a frame that does not decode drops its slots (``ok``, ``why``)."""
+    cams = cfg.cameras
+    wanted: dict[str, dict[int, list[tuple[str, list[int]]]]] = {}
+    for view, c in cams.items():
+        samples = st.samples[c.topic]
+        by_seq: dict[int, list[int]] = {}
+        for gi in np.nonzero(ok)[0]:
+            by_seq.setdefault(samples[picks[view][gi]].seq, []).append(int(gi))
+        for seq, slots in by_seq.items():
+            wanted.setdefault(c.topic, {}).setdefault(seq, []).append((view, slots))
+    writer = FrameWriter(out, list(cams), len(ok))
+    left = sum(len(v) for v in wanted.values())
+    seq = dict.fromkeys(wanted, 0)
+    try:
+        for topic, lt, msg, schema in _iter_messages(path, sorted(wanted), st.seeking):
+            k = seq[topic]
+            seq[topic] += 1
+            todo = wanted[topic].pop(k, None)
+            if todo is None:
+                continue
+            try:
+                kind, shape, payload = image_payload(schema, msg)
+                for view, slots in todo:
+                    writer.put(view, slots, k, kind, shape, payload)
+            except ValueError as e:
+                for view, slots in todo:
+                    ok[slots] = False
+                    why[slots] = f"{view}: {e} (topic {topic}, log time {lt:.3f}s)"
+            left -= 1
+            if not left:
+                break
+    except DataError:
+        raise
+    except Exception as e:
+        raise DataError(f"recording cannot be read a second time ({type(e).__name__}: {e})", file=str(path)) from None
+    finally:
+        writer.close()
+    if left:
+        raise DataError(f"{left} frames chosen on the first read were not found on the second (was the recording changed while it was converted?)",
+                        file=str(path))
+    return writer
 
 
 def _timing_report(cfg: McapConvertConfig, ref: str, grid: np.ndarray, acq: np.ndarray, cam_t: dict[str, np.ndarray],
@@ -379,11 +486,15 @@ def _convert(cfg: McapConvertConfig, files: list[Path], out: Path, cache: Path) 
             results[f.name] = json.loads(entry.read_text())
             reused += 1
             continue
+        part = cache / f".{key}.frames.tmp-{os.getpid()}"
         try:
-            res = align_recording(f, cfg)
+            res = align_recording(f, cfg, frames_path=part)
             write_npz_atomic(cache / f"{key}.npz", res["arrays"])
-            rec = {"file": f.name, "name": recording_name(f), "sha256": digest, "status": "ok", "report": res["report"], "camera_info": res["camera_info"], "arrays": f"{key}.npz"}
+            os.replace(part, cache / f"{key}.frames")  # the entry (written last) is what makes the episode cached
+            rec = {"file": f.name, "name": recording_name(f), "sha256": digest, "status": "ok", "report": res["report"], "camera_info": res["camera_info"],
+                   "arrays": f"{key}.npz", "frames": f"{key}.frames"}
         except DataError as e:
+            part.unlink(missing_ok=True)
             rec = {"file": f.name, "sha256": digest, "status": "flagged", "reason": str(e)}
             log.warning("recording flagged: %s", e, extra={"stage": "convert", "episode": f.name})
             if isinstance(e, RecordingBusy):  # still being written: try again next time
@@ -420,17 +531,19 @@ def _task_for(cfg: McapConvertConfig, stem: str) -> str:
 
 
 def _write_dataset(out: Path, cfg: McapConvertConfig, usable: list[dict], cache: Path, state: dict) -> None:
+    """Write the LeRobot dataset from the cached episodes, one frame in memory at a time."""
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     if not usable:
         raise DataError("no recording could be converted; see the flagged reasons", file=str(cfg.path(cfg.recordings)))
-    first = LazyNpz(cache / usable[0]["arrays"])
+    first = load_npz(cache / usable[0]["arrays"])
     dim_s, dim_a = first["state"].shape[1], first["actions"].shape[1]
+    first_frames = Frames(cache / usable[0]["frames"], first)
     names = list(cfg.state.joints) + (list(cfg.gripper.joints) if cfg.gripper else [])
     feats: dict[str, dict] = {}
     for v in cfg.cameras:
-        h, w = first[f"image|{v}"].shape[1:3]
+        h, w = first_frames.shape(v)
         feats[v] = {"dtype": "video", "shape": (h, w, 3), "names": ["height", "width", "channel"]}
     feats["observation.state"] = {"dtype": "float32", "shape": (dim_s,), "names": names}
     feats["acquisition_time"] = {"dtype": "float64", "shape": (1,), "names": None}  # the reference frame's true time (s, recording clock)
@@ -439,16 +552,15 @@ def _write_dataset(out: Path, cfg: McapConvertConfig, usable: list[dict], cache:
     shutil.rmtree(tmp, ignore_errors=True)
     from lerobot.configs.video import RGBEncoderConfig
 
-    ds = LeRobotDataset.create(cfg.repo_id, fps=int(round(cfg.fps)), features=feats, root=tmp, use_videos=True, rgb_encoder=RGBEncoderConfig(vcodec=cfg.vcodec))
+    # fps is an integer (the config refuses what LeRobot cannot store): the grid, info.json, the videos and i/fps agree
+    ds = LeRobotDataset.create(cfg.repo_id, fps=int(cfg.fps), features=feats, root=tmp, use_videos=True, rgb_encoder=RGBEncoderConfig(vcodec=cfg.vcodec))
     camera_meta = []
     for ep, rec in enumerate(usable):
-        z = LazyNpz(cache / rec["arrays"])
-        imgs = {v: z[f"image|{v}"] for v in cfg.cameras}
+        z = load_npz(cache / rec["arrays"])  # per-frame numbers only: the frames stay on disk
         st, act, acq = z["state"], z["actions"], z["acquisition_time"]
         task = _task_for(cfg, rec["name"])
-        for t in range(len(st)):
-            ds.add_frame({**{v: imgs[v][t] for v in cfg.cameras}, "observation.state": st[t], "action": act[t],
-                        "acquisition_time": acq[t : t + 1], "task": task})
+        for t, imgs in enumerate(Frames(cache / rec["frames"], z).iter(list(cfg.cameras))):
+            ds.add_frame({**imgs, "observation.state": st[t], "action": act[t], "acquisition_time": acq[t : t + 1], "task": task})
         ds.save_episode()
         camera_meta.append({"episode_index": ep, "recording": rec["file"], "sha256": rec["sha256"], "camera_info": rec["camera_info"], "report": rec["report"]})
     ds.finalize()

@@ -22,7 +22,27 @@ JOINT_STATE_TYPES = ("sensor_msgs/msg/JointState", "sensor_msgs/JointState")
 class Sample:
     log_time: float  # seconds
     stamp: float | None  # header / message timestamp in seconds, None when absent or zero
-    value: Any
+    value: Any  # what the alignment needs of the message (None for an image: its pixels are read on a second pass)
+    seq: int = -1  # the message's position among its topic's messages in read order (finds it again on that pass)
+
+
+@dataclass(frozen=True)
+class JointValues:
+    """A JointState without its header: what ``joint_vector`` reads (names shared between messages)."""
+
+    name: tuple[str, ...]
+    position: np.ndarray
+    velocity: np.ndarray
+    effort: np.ndarray
+
+
+_NAMES: dict[tuple[str, ...], tuple[str, ...]] = {}
+
+
+def joint_values(msg: Any) -> JointValues:
+    names = tuple(str(n) for n in msg.name)
+    names = _NAMES.setdefault(names, names)
+    return JointValues(names, *(np.asarray(list(getattr(msg, f, [])), np.float64) for f in ("position", "velocity", "effort")))
 
 
 @dataclass
@@ -33,6 +53,7 @@ class Streams:
     schemas: dict[str, str] = field(default_factory=dict)
     out_of_order: int = 0
     truncated: str | None = None
+    seeking: list[bool] = field(default_factory=list)  # per MCAP file: read through its summary (else streamed from the start)
 
 
 def header_stamp(msg: Any) -> float | None:
@@ -68,6 +89,17 @@ def decode_image(schema_name: str, msg: Any) -> np.ndarray:
             return np.repeat(img, 3, axis=2)
         return img[..., ::-1].copy() if enc == "bgr8" else img.copy()
     raise ValueError(f"message type {schema_name!r} is not an image type")
+
+
+def image_payload(schema_name: str, msg: Any) -> tuple[int, tuple[int, int], bytes]:
+    """(kind, (H, W), bytes) to store for a picked frame: a compressed image's bytes as recorded
+    (checked to decode), or a raw image's RGB pixels. Raises ValueError like ``decode_image``."""
+    from .frames import COMPRESSED, RGB
+
+    img = decode_image(schema_name, msg)
+    if schema_name in ("sensor_msgs/msg/CompressedImage", "sensor_msgs/CompressedImage", "foxglove.CompressedImage"):
+        return COMPRESSED, img.shape[:2], bytes(msg.data)
+    return RGB, img.shape[:2], np.ascontiguousarray(img).tobytes()
 
 
 def joint_vector(msg: Any, joints: list[str], field: str) -> np.ndarray | None:

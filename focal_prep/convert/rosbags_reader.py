@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import sqlite3
 from pathlib import Path
+from typing import Any, Iterator
 
 import yaml
 
@@ -40,9 +41,10 @@ def rosbag2_storage(folder: Path) -> tuple[str, list[Path]]:
         raise DataError(f"unreadable rosbag2 metadata ({type(e).__name__}: {e})", file=str(meta_file)) from None
 
 
-def read_bag(path: Path, topics: list[str]) -> Streams:
-    """Every message of the wanted topics, decoded, in log-time order (rosbags reads through
-    the bag's index, so storage order is not observable: ``out_of_order`` stays 0)."""
+def iter_bag(path: Path, topics: list[str], schemas: dict[str, str] | None = None) -> Iterator[tuple[str, float, Any]]:
+    """(topic, log time s, decoded message) of the wanted topics, in log-time order (rosbags
+    reads through the bag's index), one message in memory at a time; ``schemas`` gets each
+    topic's message type. Every failure is a DataError naming the file."""
     from rosbags.highlevel import AnyReader, AnyReaderError
     from rosbags.typesys import Stores, get_typestore
 
@@ -53,7 +55,6 @@ def read_bag(path: Path, topics: list[str]) -> Streams:
             raise DataError(f"rosbag2 storage {storage!r} is not read through rosbags here", file=str(path))
         for db in files:
             _check_sqlite(db)
-    out = Streams({t: [] for t in topics})
     fallback = get_typestore(Stores.ROS1_NOETIC if is_ros1 else Stores.ROS2_HUMBLE)
     try:
         import apsw
@@ -62,23 +63,35 @@ def read_bag(path: Path, topics: list[str]) -> Streams:
     except ImportError:  # pragma: no cover - rosbags depends on apsw
         sqlite_errors = ()
     msgtype = ""
+    wanted = set(topics)
     try:
         with AnyReader([path], default_typestore=fallback) as reader:
-            conns = [c for c in reader.connections if c.topic in out.samples]
+            conns = [c for c in reader.connections if c.topic in wanted]
             for c in conns:
-                out.schemas[c.topic] = c.msgtype
+                if schemas is not None:
+                    schemas[c.topic] = c.msgtype
             if not conns:
-                return out
+                return
             for conn, log_ns, raw in reader.messages(connections=conns):
                 msgtype = conn.msgtype
-                msg = reader.deserialize(raw, conn.msgtype)
-                out.samples[conn.topic].append(Sample(log_ns * 1e-9, header_stamp(msg), msg))
+                yield conn.topic, log_ns * 1e-9, reader.deserialize(raw, conn.msgtype)
     except AnyReaderError as e:
         raise DataError(_explain(str(e), is_ros1, msgtype), file=str(path)) from None
     except sqlite_errors as e:
         raise DataError(f"sqlite storage cannot be read ({type(e).__name__}: {e}); the file is truncated or corrupt", file=str(path)) from None
     except (KeyError, ValueError, IndexError, TypeError) as e:  # a definition the type store lacks, a short buffer
         raise DataError(f"message of type {msgtype!r} cannot be deserialized ({type(e).__name__}: {e})", file=str(path)) from None
+
+
+def read_bag(path: Path, topics: list[str], keep=None) -> Streams:
+    """Every message of the wanted topics in log-time order, as ``Streams`` (rosbags reads
+    through the bag's index, so storage order is not observable: ``out_of_order`` stays 0).
+    ``keep(topic, message, seq)`` is what a sample holds of each message (default: the message)."""
+    out = Streams({t: [] for t in topics})
+    seq = dict.fromkeys(topics, 0)
+    for topic, lt, msg in iter_bag(path, topics, out.schemas):
+        out.samples[topic].append(Sample(lt, header_stamp(msg), keep(topic, msg, seq[topic]) if keep else msg, seq[topic]))
+        seq[topic] += 1
     for v in out.samples.values():
         v.sort(key=lambda s: s.log_time)
     return out

@@ -10,7 +10,8 @@ floor of plain NumPy: one memory-mapped row per branch, standardized).
 
 The synthetic release has the real target widths in sparse shards (``fake_release.py``): it
 measures the reader's per-row cost, not the disk. One process, one core: rows are read one
-at a time, as a DataLoader worker does.
+at a time, as a DataLoader worker does; rates are per CPU second of that process (a shared
+machine stretches wall time) and setup is wall time.
 """
 
 from __future__ import annotations
@@ -41,11 +42,11 @@ def measure(release: Path, n_rows: int, baseline_rows: int) -> dict:
     n = len(reader)
     idx = rng.integers(0, n, n_rows)
 
-    def rate(fn, ids) -> float:
-        t = time.perf_counter()
+    def rate(fn, ids) -> float:  # per CPU second of this process: one core's rate, whatever else the machine runs
+        t = time.process_time()
         for i in ids:
             fn(int(i))
-        return len(ids) / (time.perf_counter() - t)
+        return len(ids) / (time.process_time() - t)
 
     np_rate = rate(reader.__getitem__, idx)
     tds = torch_dataset(release)
@@ -53,14 +54,14 @@ def measure(release: Path, n_rows: int, baseline_rows: int) -> dict:
     torch_rate = rate(tds.__getitem__, idx)
     keys = [reader[int(i)] for i in idx[:200]]
     calls = min(len(keys), 200 if n < 2_000_000 else 40)
-    t = time.perf_counter()
+    t = time.process_time()
     for r in keys[:calls]:
         reader.by_index(r["index"])
-    by_index_us = (time.perf_counter() - t) / calls * 1e6
-    t = time.perf_counter()
+    by_index_us = (time.process_time() - t) / calls * 1e6
+    t = time.process_time()
     for r in keys[:calls]:
         reader.get(r["episode_index"], r["frame_index"])
-    get_us = (time.perf_counter() - t) / calls * 1e6
+    get_us = (time.process_time() - t) / calls * 1e6
     man = reader.manifest
     shards = {(s["branch"], s["scope"]): s for s in man["shards"] if s["scope"] == "subtask"}
     mean = {b: reader.stats[f"{b}|subtask|mean"] for b in ("geometry", "motion")}
@@ -68,10 +69,10 @@ def measure(release: Path, n_rows: int, baseline_rows: int) -> dict:
     # baseline as pipeline.py has it: np.load of the whole (first) shard per row
     first = release / shards[("geometry", "subtask")]["path"]
     rows0 = shards[("geometry", "subtask")]["row_stop"]
-    t = time.perf_counter()
+    t = time.process_time()
     for i in rng.integers(0, rows0, baseline_rows):
         np.load(first)[int(i)]
-    naive = baseline_rows / (time.perf_counter() - t)
+    naive = baseline_rows / (time.process_time() - t)
     # plain NumPy floor: memory maps opened once, one row per branch, standardized
     mms = {b: [(s["row_start"], s["row_stop"], np.load(release / s["path"], mmap_mode="r")) for s in man["shards"] if s["branch"] == b and s["scope"] == "subtask"]
            for b in ("geometry", "motion")}

@@ -117,7 +117,7 @@ def read_metadata(root: Path) -> DatasetMeta:
             raise DataError("no episode metadata (meta/episodes/*.parquet)", file=str(root / "meta" / "episodes"))
         for p in paths:
             files.append(str(p))
-            t = pq.read_table(p, columns=["episode_index", "length", "tasks"]).to_pydict()
+            t = pq.ParquetFile(p).read(columns=["episode_index", "length", "tasks"]).to_pydict()  # not read_table: it imports pandas
             for e, n, tasks in zip(t["episode_index"], t["length"], t["tasks"]):
                 eps.append(EpisodeMeta(int(e), int(n), str((tasks or [""])[0])))
     else:

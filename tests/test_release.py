@@ -283,6 +283,23 @@ def test_numpy_reader(demo_release):
     # an invalid row is exact zeros raw
     last = raw.get(0, raw.episode(0)["length"] - 1)
     assert not last["motion_valid_full"] and not last["motion_full"].any()
+    # a batch read gives the same values as row reads; columns come as NumPy (numbers, per-view lists) or Arrow (text)
+    pos = [len(std) - 1, 0, 5, 5, 17]
+    b = std.batch(pos)
+    for j, i in enumerate(pos):
+        row = std[i]
+        for k, v in row.items():
+            assert np.array_equal(v, b[k][j]) if isinstance(v, np.ndarray) else v == b[k][j], k
+    assert b["geometry_subtask"].dtype == np.float32 and b["index"].dtype == np.int64 and b["geometry_valid_full"].dtype == bool
+    with pytest.raises(IndexError):
+        std.batch([0, len(std)])
+    assert isinstance(std.column("index"), np.ndarray) and std.column("geometry_view_mass_full").shape == (len(std), 2)
+    assert std.column("subtask_text").to_pylist()[pos[2]] == std[pos[2]]["subtask_text"]
+    for i in range(0, len(std), 7):  # every key lookup agrees with the row position
+        r = std[i]
+        assert std.position(r["episode_index"], r["frame_index"]) == i and std.by_index(r["index"])["frame_index"] == r["frame_index"]
+    with pytest.raises(KeyError):
+        std.by_index(10**12)
 
 
 def test_torch_dataset_and_lerobot_join(demo_release, demo_src):

@@ -35,8 +35,7 @@ class _Rows:
         import pyarrow.compute as pc
 
         valid = [f"{b}_valid_{s}" for s in scopes for b in BRANCH_DIMS]
-        t = pq.read_table(root / ROWS, columns=["episode_index", "frame_index", "index", "subtask_index", "subtask_text", "entities", *valid],
-                          memory_map=True)
+        t = _read(root / ROWS, ["episode_index", "frame_index", "index", "subtask_index", "subtask_text", "entities", *valid])
         self.n = t.num_rows
         self.episode = _narrow(t["episode_index"].to_numpy())
         self.frame = _narrow(t["frame_index"].to_numpy())
@@ -82,6 +81,12 @@ class _Rows:
         hi = int(np.searchsorted(self.episode, episode, "right"))  # a release that breaks the rule: search
         j = lo + int(np.searchsorted(self.frame[lo:hi], frame))
         return j if j < hi and self.frame[j] == frame else -1
+
+
+def _read(path: Path, columns: list[str] | None = None):
+    """A parquet file's columns as an Arrow table, memory-mapped (``pq.ParquetFile``, not
+    ``pq.read_table``: that goes through pyarrow.dataset, which imports pandas)."""
+    return pq.ParquetFile(path, memory_map=True).read(columns=columns)
 
 
 def _fits(x: int, a: np.ndarray) -> bool:
@@ -141,7 +146,7 @@ class ReleaseReader:
     def table(self):
         """rows.parquet as an Arrow table (columnar, memory-mapped: no Python objects per row)."""
         if self._table is None:
-            self._table = pq.read_table(self.root / ROWS, memory_map=True)
+            self._table = _read(self.root / ROWS)
         return self._table
 
     @property
@@ -150,7 +155,7 @@ class ReleaseReader:
         start, content fingerprint, split, task, exclusion, stage fingerprints, annotation
         provenance), sorted by ``episode_index``."""
         if self._episodes is None:
-            self._episodes = pq.read_table(self.root / EPISODES, memory_map=True)
+            self._episodes = _read(self.root / EPISODES)
         return self._episodes
 
     def episode(self, episode_index: int) -> dict[str, Any]:
@@ -174,7 +179,7 @@ class ReleaseReader:
         text and entity lists (``.to_pylist()`` for Python objects)."""
         import pyarrow as pa
 
-        col = pq.read_table(self.root / ROWS, columns=[name], memory_map=True)[name]
+        col = _read(self.root / ROWS, [name])[name]
         typ = col.type
         if pa.types.is_string(typ) or pa.types.is_large_string(typ) or (pa.types.is_list(typ) and pa.types.is_string(typ.value_type)):
             return col

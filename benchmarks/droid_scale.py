@@ -103,8 +103,13 @@ def run_config(tmp: Path, n: int) -> Path:
 
 
 # ----------------------------------------------------------------------------- 3. release
+SHARED = 64  # distinct cached episodes; episode e reads those of e % SHARED (setup would otherwise dominate)
+
+
 def write_pool_units(tmp: Path, n_eps: int) -> None:
-    """What ingest, annotate and pool leave per episode (random raw targets, their moments)."""
+    """What annotate and pool leave per episode (random raw targets, their moments), for
+    ``SHARED`` episodes: every episode's unit folder is one of them (``context``), so the
+    stages still read two archives and an annotation per episode, from the page cache."""
     import numpy as np
     import yaml
 
@@ -126,7 +131,7 @@ def write_pool_units(tmp: Path, n_eps: int) -> None:
         write_json_atomic(cache / stage / "ep_000000/x/record.json", {"inputs": {"params": {"teacher": teacher, "annotator": {"kind": "none"}, "source": {"kind": "none"}}}})
     half = T // 2
     valid_m = np.arange(T) < T - 10
-    for e in range(n_eps):
+    for e in range(min(n_eps, SHARED)):
         for stage in ("annotate", "pool"):
             (cache / stage / f"ep_{e:06d}/x").mkdir(parents=True, exist_ok=True)
         rec = AnnotationRecord(e, "t", T, [Subtask(0, "pick up the marker", 0, half - 1, ["marker"]), Subtask(1, "put the marker in the cup", half, T - 1, ["marker", "cup"])],
@@ -151,21 +156,12 @@ def write_pool_units(tmp: Path, n_eps: int) -> None:
 
 
 def context(tmp: Path, n: int, stage: str):
-    from focal_prep.config import load_run_config
-    from focal_prep.engine.stage import UnitContext
-    from focal_prep.sources import CameraInfo, EpisodeInfo
+    from release_memory import context as release_context  # the UnitContext the engine would give a dataset-level stage
 
-    cfg = load_run_config(tmp / "run.yaml")
-    cams = {k: CameraInfo(k, 180, 320, "video") for k in VIEWS}
-    eps = [EpisodeInfo(e, T, 15.0, "t", e * T, cams, f"{e:064x}", "x") for e in range(n)]
-    cache = tmp / "out/cache"
-    ups = {s: {e: cache / s / f"ep_{e:06d}/x" for e in range(n)} for s in ("annotate", "pool")}
-    ups |= {s: {0: cache / s / "ep_000000/x"} for s in ("geometry", "motion", "masks")}
-    out = cache / stage / "dataset/x"
-    out.mkdir(parents=True, exist_ok=True)
-    fps = {s: {str(e): f"{e:064x}" for e in range(n)} for s in ("ingest", "annotate", "masks", "geometry", "motion", "pool")} | {"stats": "5" * 64}
-    return cfg, UnitContext(stage=stage, config=cfg, out_dir=out, params={"std_floor": 1e-6, "split": cfg.split.model_dump(mode="json"), "train_split": "train"},
-                            episodes=eps, upstream={"stats": cache / "stats/dataset/x"}, upstream_all=ups, upstream_fingerprints=fps, fingerprint="0" * 64)
+    cfg, ctx = release_context(tmp, n, stage, T, tuple(VIEWS))
+    for s in ("annotate", "pool"):
+        ctx.upstream_all[s] = {e: d.parent.parent / f"ep_{e % SHARED:06d}" / d.name for e, d in ctx.upstream_all[s].items()}
+    return cfg, ctx
 
 
 # ----------------------------------------------------------------------------- children

@@ -5,7 +5,7 @@ same run (the whole shard loaded per row, as ``pipeline.py`` measures it; at 1M 
 floor of plain NumPy: one memory-mapped row per branch, standardized).
 
     python benchmarks/loader_access.py                       # runs the robosuite demo first (minutes)
-    python benchmarks/loader_access.py --release out/demo/releases/robosuite-demo/1 --rows 1000000
+    python benchmarks/loader_access.py --release out/demo/releases/robosuite-demo/1 --rows 1000000 10000000
     python benchmarks/loader_access.py --release R --baseline-src /tmp/main-checkout   # also the code of another checkout, same releases
 
 The synthetic release has the real target widths in sparse shards (``fake_release.py``): it
@@ -48,10 +48,18 @@ def measure(release: Path, n_rows: int, baseline_rows: int) -> dict:
             fn(int(i))
         return len(ids) / (time.process_time() - t)
 
+    cold = rate(reader.__getitem__, idx)  # first touch of each row's pages (the page cache fills)
     np_rate = rate(reader.__getitem__, idx)
     tds = torch_dataset(release)
     tds[0]
     torch_rate = rate(tds.__getitem__, idx)
+    batch_rate = None
+    if hasattr(reader, "batch"):  # batches of 256 random rows in one read (a DataLoader's __getitems__, numpy_batches)
+        batches = idx[: len(idx) // 256 * 256].reshape(-1, 256)
+        t = time.process_time()
+        for b in batches:
+            reader.batch(b)
+        batch_rate = batches.size / (time.process_time() - t)
     keys = [reader[int(i)] for i in idx[:200]]
     calls = min(len(keys), 200 if n < 2_000_000 else 40)
     t = time.process_time()
@@ -63,12 +71,12 @@ def measure(release: Path, n_rows: int, baseline_rows: int) -> dict:
         reader.get(r["episode_index"], r["frame_index"])
     get_us = (time.process_time() - t) / calls * 1e6
     man = reader.manifest
-    shards = {(s["branch"], s["scope"]): s for s in man["shards"] if s["scope"] == "subtask"}
+    shards = {(s["branch"], s["scope"]): s for s in man["shards"] if s["scope"] == "subtask" and s["row_start"] == 0}  # the first shard
     mean = {b: reader.stats[f"{b}|subtask|mean"] for b in ("geometry", "motion")}
     std = {b: reader.stats[f"{b}|subtask|std"] for b in ("geometry", "motion")}
     # baseline as pipeline.py has it: np.load of the whole (first) shard per row
     first = release / shards[("geometry", "subtask")]["path"]
-    rows0 = shards[("geometry", "subtask")]["row_stop"]
+    rows0 = shards[("geometry", "subtask")]["row_stop"]  # its row count (it starts at row 0)
     t = time.process_time()
     for i in rng.integers(0, rows0, baseline_rows):
         np.load(first)[int(i)]
@@ -85,7 +93,7 @@ def measure(release: Path, n_rows: int, baseline_rows: int) -> dict:
                     break
 
     floor = rate(floor_row, idx)
-    return {"rows": n, "setup_s": setup, "numpy_rows_s": np_rate, "torch_rows_s": torch_rate, "by_index_us": by_index_us, "get_us": get_us,
+    return {"rows": n, "setup_s": setup, "cold_rows_s": cold, "numpy_rows_s": np_rate, "batch_rows_s": batch_rate, "torch_rows_s": torch_rate, "by_index_us": by_index_us, "get_us": get_us,
             "np_load_rows_s": naive, "memmap_floor_rows_s": floor}
 
 
@@ -120,25 +128,26 @@ def demo_release(tmp: Path) -> Path:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--release", type=Path, help="a release to read (default: run the robosuite demo)")
-    ap.add_argument("--rows", type=int, default=1_000_000, help="rows of the synthetic release (0: none)")
+    ap.add_argument("--rows", type=int, nargs="*", default=[1_000_000], help="rows of the synthetic releases (none: only the demo)")
     ap.add_argument("--baseline-src", type=Path, help="also measure the focal_prep of this checkout, on the same releases")
     a = ap.parse_args()
     tmp = Path(tempfile.mkdtemp())
     releases = {"demo": a.release or demo_release(tmp)}
-    if a.rows:
+    for rows in a.rows:
         sys.path.insert(0, str(ROOT))
         from fake_release import reader_release  # noqa: E402
 
         t = time.perf_counter()
-        releases[f"{a.rows // 1000}k rows"] = reader_release(tmp / "synthetic", a.rows // 300, 300)
-        print(f"synthetic release: {a.rows // 300} episodes x 300 frames, written in {time.perf_counter() - t:.1f} s")
+        releases[f"{rows // 1000}k rows"] = reader_release(tmp / f"synthetic{rows}", rows // 300, 300)
+        print(f"synthetic release: {rows // 300} episodes x 300 frames, written in {time.perf_counter() - t:.1f} s")
     srcs = {"this": ROOT} | ({"baseline": a.baseline_src} if a.baseline_src else {})
-    print(f"{'release':>12} {'code':>9} {'rows':>9} {'setup s':>8} {'numpy r/s':>10} {'torch r/s':>10} {'by_index us':>12} {'get us':>8} "
+    print("rates per CPU second of one process; 'cold': the first read of each row (its pages enter the page cache), then warm rows")
+    print(f"{'release':>12} {'code':>9} {'rows':>9} {'setup s':>8} {'cold r/s':>9} {'numpy r/s':>10} {'batch r/s':>10} {'torch r/s':>10} {'by_index us':>12} {'get us':>8} "
           f"{'np.load r/s':>12} {'memmap r/s':>11} {'numpy/np.load':>14}")
     for name, rel in releases.items():
         for code, src in srcs.items():
             r = run_child(src, rel, 4000 if name == "demo" else 20000, 200 if name == "demo" else 10)
-            print(f"{name:>12} {code:>9} {r['rows']:>9} {r['setup_s']:>8.2f} {r['numpy_rows_s']:>10.0f} {r['torch_rows_s']:>10.0f} {r['by_index_us']:>12.1f} "
+            print(f"{name:>12} {code:>9} {r['rows']:>9} {r['setup_s']:>8.2f} {r['cold_rows_s']:>9.0f} {r['numpy_rows_s']:>10.0f} {r['batch_rows_s'] or 0:>10.0f} {r['torch_rows_s']:>10.0f} {r['by_index_us']:>12.1f} "
                   f"{r['get_us']:>8.1f} {r['np_load_rows_s']:>12.1f} {r['memmap_floor_rows_s']:>11.0f} {r['numpy_rows_s'] / r['np_load_rows_s']:>13.1f}x")
     subprocess.run(["rm", "-rf", str(tmp)])
 

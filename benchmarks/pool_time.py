@@ -11,6 +11,8 @@ assembles 2 geometry views and 1 motion view, so frame-views = frames x 3. The s
 episode's teacher caches are written through the real teacher pass (``run_teacher``: atoms from
 the masks, coverage-weighted sums of fixed random features), so what pool reads is what a
 teacher stage writes; 6 entities (discs and boxes moving across the frame), 2 subtasks.
+Times are CPU seconds of the process (best of ``--repeat``), which a loaded machine inflates
+much less than wall time.
 """
 
 from __future__ import annotations
@@ -24,14 +26,23 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
-if not os.environ.get("PYTHONPATH"):
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-else:  # another checkout's focal_prep through PYTHONPATH; the episode builder from this one's tests/
-    sys.path.append(str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+if not os.environ.get("PYTHONPATH"):  # else another checkout's focal_prep, through PYTHONPATH
+    sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from tests.atom_units import synthetic_units, time_pool  # noqa: E402
+def _atom_units():
+    """This checkout's tests/atom_units.py (the episode builder), whichever focal_prep is measured."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("atom_units", ROOT / "tests" / "atom_units.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)  # type: ignore[union-attr]
+    return mod
+
+
+synthetic_units, time_pool = _atom_units().synthetic_units, _atom_units().time_pool
 
 
 def demo_units(out_root: Path) -> list[tuple[int, int, dict[str, Path], dict]]:
@@ -59,19 +70,19 @@ def main() -> None:
 
     print(f"code: {Path(focal_prep.__file__).parent}")
     tmp = Path(tempfile.mkdtemp())
-    print(f"{'episode':>26} {'frames':>6} {'frame-views':>11} {'pool s':>8} {'ms per frame-view':>18}")
+    print(f"{'episode':>26} {'frames':>6} {'frame-views':>11} {'pool CPU s':>10} {'ms per frame-view':>18}  (best of {a.repeat})")
     if a.output_root:
         total_t = total_fv = 0.0
         for ep, T, dirs, p in demo_units(a.output_root):
             (tmp / f"demo{ep}").mkdir(parents=True)
             s = time_pool(dirs, T, p["geometry_views"], p["motion_view"], tmp / f"demo{ep}", a.repeat)
             total_t, total_fv = total_t + s, total_fv + 3 * T
-            print(f"{'robosuite demo ep ' + str(ep) + ' (128x128)':>26} {T:>6} {3 * T:>11} {s:>8.3f} {s / (3 * T) * 1e3:>18.3f}")
-        print(f"{'robosuite demo, all':>26} {'':>6} {int(total_fv):>11} {total_t:>8.3f} {total_t / total_fv * 1e3:>18.3f}")
+            print(f"{'robosuite demo ep ' + str(ep) + ' (128x128)':>26} {T:>6} {3 * T:>11} {s:>10.3f} {s / (3 * T) * 1e3:>18.3f}")
+        print(f"{'robosuite demo, all':>26} {'':>6} {int(total_fv):>11} {total_t:>10.3f} {total_t / total_fv * 1e3:>18.3f}")
     for h, w in ((128, 128), (480, 640)):
         dirs = synthetic_units(tmp / f"syn{h}", a.frames, h, w)
         s = time_pool(dirs, a.frames, ["image", "wrist_image"], "image", tmp / f"syn{h}", a.repeat)
-        print(f"{f'synthetic {h}x{w}':>26} {a.frames:>6} {3 * a.frames:>11} {s:>8.3f} {s / (3 * a.frames) * 1e3:>18.3f}")
+        print(f"{f'synthetic {h}x{w}':>26} {a.frames:>6} {3 * a.frames:>11} {s:>10.3f} {s / (3 * a.frames) * 1e3:>18.3f}")
     import shutil
 
     shutil.rmtree(tmp, ignore_errors=True)

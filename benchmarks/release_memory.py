@@ -69,14 +69,15 @@ def setup(n: int, tmp: Path) -> None:
             write_npz_atomic(cache / f"pool/ep_{e:06d}/x/{branch}.npz", a, compress=False)
 
 
-def context(tmp: Path, n: int, stage: str):
+def context(tmp: Path, n: int, stage: str, length: int = T, views: tuple[str, ...] = ("image", "wrist_image")):
+    """The UnitContext the engine would give the dataset-level ``stage`` over ``n`` episodes."""
     from focal_prep.config import load_run_config
     from focal_prep.engine.stage import UnitContext
     from focal_prep.sources import CameraInfo, EpisodeInfo
 
     cfg = load_run_config(tmp / "run.yaml")
-    cams = {k: CameraInfo(k, 64, 64, "video") for k in ("image", "wrist_image")}
-    eps = [EpisodeInfo(e, T, 10.0, "t", e * T, cams, f"{e:064x}", "x") for e in range(n)]
+    cams = {k: CameraInfo(k, 64, 64, "video") for k in views}
+    eps = [EpisodeInfo(e, length, 10.0, "t", e * length, cams, f"{e:064x}", "x") for e in range(n)]
     cache = tmp / "out/cache"
     ups = {s: {e: cache / s / f"ep_{e:06d}/x" for e in range(n)} for s in ("ingest", "annotate", "pool")}
     ups |= {s: {0: cache / s / "ep_000000/x"} for s in ("geometry", "motion", "masks")}

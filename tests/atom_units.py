@@ -77,9 +77,9 @@ def time_pool(dirs: dict[str, Path], T: int, views: list[str], motion_view: str,
         out = tmp / f"pool-{r}"
         out.mkdir()
         ctx = UnitContext(stage="pool", config=None, out_dir=out, params=params, episode=ep, upstream=dirs)  # type: ignore[arg-type]
-        t0 = time.perf_counter()
+        t0 = time.process_time()  # CPU seconds of this process: a shared machine stretches wall time, much less this
         PoolStage().run(ctx)
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, time.process_time() - t0)
     return best
 
 

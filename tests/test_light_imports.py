@@ -2,7 +2,9 @@
 ``plan`` and ``verify`` read LeRobot v3.0 metadata with pyarrow and never import lerobot,
 torch or a tokenizer; the decoders (PyAV, Pillow) are imported by the units that decode.
 
-Checked on what a process has imported (``sys.modules``), never on a time."""
+Checked on what a process has imported (``sys.modules``), never on a time. (``verify`` may
+import pandas: pyarrow itself imports it the first time it converts Python or NumPy values
+to an Arrow array, which verify's Arrow comparisons do.)"""
 
 import json
 import subprocess
@@ -29,4 +31,5 @@ def test_metadata_commands_import_neither_lerobot_nor_torch(demo_release):
     results = json.loads(next(line for line in p.stdout.splitlines() if line.startswith("RESULT "))[7:])
     assert [r["code"] for r in results] == [0, 0, 0, 0], (results, p.stderr[-2000:])
     for r in results:  # cumulative: the first command that imports a heavy module is named
-        assert r["heavy"] == [], f"`focal-prep {r['argv']}` imported {r['heavy']}"
+        heavy = [m for m in r["heavy"] if not (r["argv"] == "verify" and m == "pandas")]
+        assert heavy == [], f"`focal-prep {r['argv']}` imported {heavy}"

@@ -66,7 +66,7 @@ class _Rows:
     def by_index(self, g: int) -> int:
         if not _fits(g, self.index_sorted):
             return -1
-        j = int(np.searchsorted(self.index_sorted, g))
+        j = int(np.searchsorted(self.index_sorted, self.index_sorted.dtype.type(g)))
         if j < self.n and self.index_sorted[j] == g:
             return j if self.index_order is None else int(self.index_order[j])
         return -1
@@ -74,12 +74,13 @@ class _Rows:
     def position(self, episode: int, frame: int) -> int:
         if not _fits(episode, self.episode) or frame < 0:
             return -1
-        lo = int(np.searchsorted(self.episode, episode, "left"))
+        e = self.episode.dtype.type(episode)  # the array's own type: a Python int would make NumPy cast the whole array per call
+        lo = int(np.searchsorted(self.episode, e, "left"))
         i = lo + frame  # rows of an episode are its frames 0..T-1 in order (verify checks it)
         if i < self.n and self.episode[i] == episode and self.frame[i] == frame:
             return i
-        hi = int(np.searchsorted(self.episode, episode, "right"))  # a release that breaks the rule: search
-        j = lo + int(np.searchsorted(self.frame[lo:hi], frame))
+        hi = int(np.searchsorted(self.episode, e, "right"))  # a release that breaks the rule: search
+        j = lo + int(np.searchsorted(self.frame[lo:hi], self.frame.dtype.type(frame)))
         return j if j < hi and self.frame[j] == frame else -1
 
 
@@ -89,10 +90,14 @@ def _read(path: Path, columns: list[str] | None = None):
     return pq.ParquetFile(path, memory_map=True).read(columns=columns)
 
 
+_LIMITS = {np.dtype(t): (int(np.iinfo(t).min), int(np.iinfo(t).max)) for t in (np.int32, np.int64)}
+
+
 def _fits(x: int, a: np.ndarray) -> bool:
-    """x can be looked up in a (a NumPy search would overflow on an int32 array otherwise)."""
-    info = np.iinfo(a.dtype)
-    return info.min <= x <= info.max
+    """x can be looked up in a as a value of a's own type (searching a NumPy array for a value of
+    another type casts the whole array first: O(n) per lookup)."""
+    lo, hi = _LIMITS[a.dtype]
+    return lo <= x <= hi
 
 
 def _narrow(a: np.ndarray) -> np.ndarray:
@@ -275,15 +280,25 @@ class ReleaseReader:
             "entities": [r.entities(int(i)) for i in pos],
         }
         for key, vkey, starts, shards, mean, std, valid in self._row_plan():
-            x = np.empty((pos.size, len(mean)), np.float32)
             k = np.searchsorted(np.asarray(starts), pos, "right") - 1
-            for s in np.unique(k):
-                start, stop, path = shards[s]
-                sel = np.nonzero(k == s)[0]
-                if pos[sel].max() >= stop:
-                    raise IndexError(f"row {int(pos[sel].max())} is not in any shard of {key}")
-                x[sel] = self._shard(path)[pos[sel] - start]
-            out[key] = x if self.raw else ((x - mean) / std).astype(np.float32)
+            groups = np.unique(k)
+            for s in groups:
+                if pos[k == s].max() >= shards[s][1]:
+                    raise IndexError(f"row {int(pos[k == s].max())} is not in any shard of {key}")
+            if len(groups) == 1:  # the common case: one gather, no scatter into a fresh buffer
+                start, _, path = shards[int(groups[0])]
+                x = self._shard(path)[pos - start]
+            else:
+                x = np.empty((pos.size, len(mean)), np.float32)
+                for s in groups:
+                    start, _, path = shards[int(s)]
+                    sel = np.nonzero(k == s)[0]
+                    x[sel] = self._shard(path)[pos[sel] - start]
+            if not self.raw:  # the same operations as a row read, on the batch, in place: one float64 temporary, not two
+                t = np.subtract(x, mean)
+                np.divide(t, std, out=t)
+                x = t.astype(np.float32)
+            out[key] = x
             out[vkey] = valid[pos].astype(bool)
         return out
 

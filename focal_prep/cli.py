@@ -1,5 +1,5 @@
-"""Command line: ``focal-prep run | status | plan | verify | audit | inspect | review | manifest |
-export | convert | demo``.
+"""Command line: ``focal-prep run | status | unlock | plan | verify | audit | inspect | review |
+eval | manifest | export | convert | demo``.
 
 Heavy imports (lerobot, torch, rerun) happen inside the commands that need them, so that
 ``focal-prep --help`` answers at once.
@@ -96,7 +96,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         getattr(executor, "close", lambda: None)()
     write_json_atomic(cfg.path(cfg.output_root) / "reports" / "last_run.json", report.to_json())
     print(f"focal-prep run {args.config}:")
-    print(report.describe())
+    print(report.describe(debug=getattr(args, "debug", False)))
     if cfg.stages.release is not None and "release" in plan.selected and report.ok:
         print(f"release: {cfg.path(cfg.output_root) / 'releases' / cfg.stages.release.name / cfg.stages.release.version}")
     return 0 if report.ok else 1
@@ -115,6 +115,54 @@ def cmd_status(args: argparse.Namespace) -> int:
         done = c.get("cached", 0) + c.get("excluded", 0)
         extra = ", ".join(f"{v} {k}" for k, v in sorted(c.items()) if k != "cached")
         print(f"  {name:9s} {done}/{total} done" + (f" ({extra})" if extra else ""))
+    _print_leases(plan.store)
+    return 0
+
+
+def _print_leases(store) -> None:
+    """The runs holding this output root and what they claim (``focal-prep status``)."""
+    leases, claims = store.leases(), store.claims()
+    if not leases and not claims:
+        print("  no run holds this output root")
+        return
+    per_run: dict[str, list] = {}
+    for c in claims:
+        per_run.setdefault(c.holder.run_id if c.holder else "?", []).append(c)
+    for ls in leases:
+        who = ls.holder.describe() if ls.holder else f"lease file {ls.path}"
+        n = len(per_run.pop(ls.run_id, []))
+        print(f"  lease {ls.run_id}: {who}: {'ALIVE' if ls.alive else 'dead'} ({ls.why}); {n} claim(s)")
+    for run_id, cs in sorted(per_run.items()):
+        for c in cs:
+            print(f"  claim {c.describe()}")
+
+
+def cmd_unlock(args: argparse.Namespace) -> int:
+    """Break leases and claims by hand (a run on a host that will never come back, when its
+    TTL is too long to wait for). A live run's are refused unless --force."""
+    from .config import load_run_config
+    from .engine.store import UnitStore
+    from .errors import ConfigError
+
+    cfg = load_run_config(args.config)
+    store = UnitStore(cfg.path(cfg.output_root))
+    if not args.all and not args.run:
+        _print_leases(store)
+        print("name the run to unlock with --run RUN_ID, or --all")
+        return 0
+    leases = [ls for ls in store.leases() if args.all or ls.run_id == args.run]
+    claims = [c for c in store.claims() if args.all or (c.holder is not None and c.holder.run_id == args.run)]
+    if args.run and not leases and not claims:
+        raise ConfigError(f"--run {args.run}: no lease or claim of that run in {store.root}")
+    live = [x for x in [*leases, *claims] if x.alive]
+    if live and not args.force:
+        raise ConfigError(f"{len(live)} of these are held by a live run ({live[0].why}); stop that run first, or pass --force")
+    for ls in leases:
+        store.break_lease(ls.run_id)
+        print(f"broke lease {ls.run_id} ({ls.why})")
+    for c in claims:
+        store.break_claim(c.key)
+        print(f"broke claim {c.describe()}")
     return 0
 
 
@@ -197,6 +245,12 @@ def cmd_review(args: argparse.Namespace) -> int:
     return review_command(args)
 
 
+def cmd_eval(args: argparse.Namespace) -> int:
+    from .eval import commands
+
+    return commands.annotations_command(args) if args.eval_command == "annotations" else commands.masks_command(args)
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from .errors import ConfigError
 
@@ -212,6 +266,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
         res = make_robosuite_demo(Path(args.out), episodes_per_task=args.episodes_per_task, size=args.size, seed=args.seed, max_frames=args.max_frames)
         secs = res["seconds_per_episode"]
         print(f"wrote {args.out}: {len(secs)} episodes, frames {res['frames']}, {sum(secs) / len(secs):.1f} s per episode")
+        return 0
+    if args.kind == "scenes":
+        from .demo.replay_scenes import make_scenes_demo
+
+        cfg = make_scenes_demo(Path(args.out), episodes_per_task=args.episodes_per_task, size=args.size, seed=args.seed,
+                               frames=args.max_frames or 20, write_config=not args.data_only)
+        print(f"wrote {args.out} (run config {cfg})")
         return 0
     from .demo.synthetic import make_synthetic_demo
 
@@ -270,9 +331,16 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--quiet", action="store_true", help="no progress bars")
     r.set_defaults(func=cmd_run)
 
-    s = sub.add_parser("status", help="progress per stage")
+    s = sub.add_parser("status", help="progress per stage, and the runs holding the output root (leases, claims)")
     s.add_argument("config")
     s.set_defaults(func=cmd_status)
+
+    ul = sub.add_parser("unlock", help="break the leases and claims of a run that will not come back")
+    ul.add_argument("config")
+    ul.add_argument("--run", help="the run id (focal-prep status lists them)")
+    ul.add_argument("--all", action="store_true", help="every lease and claim of this output root")
+    ul.add_argument("--force", action="store_true", help="also when the holder looks alive")
+    ul.set_defaults(func=cmd_unlock)
 
     v = sub.add_parser("verify", help="check a release: schema, hashes, shapes, rows, validity, statistics")
     v.add_argument("release", help="release folder or its manifest.json")
@@ -320,11 +388,34 @@ def build_parser() -> argparse.ArgumentParser:
     rv.add_argument("--ground-truth", help="manual annotation file to compare with (the demos: demo/<name>/ground_truth.json)")
     rv.add_argument("--tolerance", type=int, default=3, help="QA: frames counted as agreeing")
     rv.add_argument("--json", action="store_true")
+    rv.add_argument("--serve", action="store_true", help="serve the review page (episode list, episode pages, decisions) on --host:--port")
+    rv.add_argument("--host", default="127.0.0.1", help="--serve: address to listen on (default loopback; any other needs --token)")
+    rv.add_argument("--port", type=int, default=8765, help="--serve: port (default 8765; 0: any free port)")
+    rv.add_argument("--token", help="--serve: every request must carry this token (or set $FOCAL_PREP_REVIEW_TOKEN)")
     rv.set_defaults(func=cmd_review)
 
-    d = sub.add_parser("demo", help="generate a demo dataset: robosuite (simulator, needs the sim extra) or synthetic (drawn, for tests)")
+    ev = sub.add_parser("eval", help="how right are the labels: annotations against ground truth or another run, masks against reference masks")
+    esub = ev.add_subparsers(dest="eval_command", required=True)
+    ea = esub.add_parser("annotations", help="subtask boundaries and texts of a run's annotate cache against ground truth (--ground-truth) or another run (--against)")
+    ea.add_argument("config")
+    src = ea.add_mutually_exclusive_group(required=True)
+    src.add_argument("--ground-truth", help="manual annotation file (docs/annotations.md), e.g. demo/robosuite/ground_truth.json")
+    src.add_argument("--against", metavar="CONFIG2", help="another run config whose annotate cache is the reference")
+    em = esub.add_parser("masks", help="entity masks of a run's masks cache against another run's (--reference)")
+    em.add_argument("config")
+    em.add_argument("--reference", required=True, metavar="CONFIG2", help="run config whose masks cache is the reference (e.g. simulator masks)")
+    em.add_argument("--min-iou", type=float, default=0.5, help="IoU from which a track covers a reference entity (identity)")
+    em.add_argument("--bad-iou", type=float, default=0.5, help="a track with a lower mean IoU is bad (scores the QA flags)")
+    for e in (ea, em):
+        e.add_argument("--episodes", help="episode indices, e.g. '0,2-4'")
+        e.add_argument("--json", action="store_true", help="the full result as JSON")
+        e.add_argument("--report", metavar="DIR", help="write an offline HTML report (PNG plots, needs the report extra) into DIR")
+    ev.set_defaults(func=cmd_eval)
+
+    d = sub.add_parser("demo", help="generate a demo dataset: robosuite (simulator, needs the sim extra), scenes (plain MuJoCo, two scenes "
+                       "with raw states for the replay source, needs the replay extra) or synthetic (drawn, for tests)")
     d.add_argument("out")
-    d.add_argument("--kind", choices=["robosuite", "synthetic"], default="robosuite")
+    d.add_argument("--kind", choices=["robosuite", "scenes", "synthetic"], default="robosuite")
     d.add_argument("--max-frames", type=int, default=None, help="robosuite: stop recording an episode after this many frames")
     d.add_argument("--episodes-per-task", type=int, default=2)
     d.add_argument("--size", type=int, default=128)

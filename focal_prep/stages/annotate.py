@@ -17,15 +17,22 @@ from ..annotators.base import Subtask
 from ..atomic import write_json_atomic
 from ..components import require_installed
 from ..config import ANNOTATORS, RunConfig
-from ..engine import Stage, UnitContext
+from ..engine import UnitContext
 from ..errors import DataError
 from ..hashing import sha256_json
-from .common import ANNOTATION_FILE, TaskLookup, task_spec_for
+from .annotation_files import ANNOTATION_FILE
+from .common import BackendStage, TaskLookup, task_manifest, task_spec_for
 
 
-class AnnotateStage(Stage):
+class AnnotateStage(BackendStage):
     name = "annotate"
     version = "2"
+    registry = ANNOTATORS
+    field_path = "stages.annotate"
+    reads = {"ingest": ()}
+
+    def component(self, config: RunConfig):
+        return config.stages.annotate
 
     def params(self, config: RunConfig) -> dict[str, Any]:
         p = config.stages.annotate
@@ -34,7 +41,10 @@ class AnnotateStage(Stage):
         return {"annotator": make_annotator(p, config).identity(), "review_state": p.review_state}
 
     def check(self, config: RunConfig, episodes) -> None:
-        """Plan time: what the annotator's config names exists (e.g. the VLM's views)."""
+        """Plan time: the task manifest parses and what the annotator's config names exists
+        (e.g. the VLM's views); units are keyed on ingest's output, so nothing else reads the
+        manifest before a unit runs."""
+        task_manifest(config)  # the named error for a missing or malformed manifest
         p = config.stages.annotate
         if p is not None:
             require_installed("stages.annotate.annotator", ANNOTATORS, p)  # before the annotator's module is imported

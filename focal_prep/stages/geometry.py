@@ -15,24 +15,28 @@ import numpy as np
 
 from ..components import require_installed
 from ..config import GEOMETRY_TEACHERS, RunConfig
-from ..engine import Stage, UnitContext
+from ..engine import UnitContext
 from ..errors import DataError
 from ..teachers import geometry_teacher_identity, make_geometry_teacher
-from ..teachers.base import with_resolved_paths
-from .common import ATOMS_FILE, MASKS_FILE, read_masks
-from .teacher_pass import episode_atoms, run_teacher
+from ..teachers.base import check_precision, with_resolved_paths
+from .common import ATOMS_FILE, MASKS_FILE, BackendStage, read_masks
+from .teacher_pass import decode_views, episode_atoms, run_teacher
 
 
-class GeometryStage(Stage):
+class GeometryStage(BackendStage):
     name = "geometry"
     version = "3"  # 3: atoms.npz records the masks file and the partition checksums it was computed from (pool checks them)
+    registry = GEOMETRY_TEACHERS
+    field_path = "stages.geometry.teacher"
+    decodes = True
+    reads = {"ingest": (), "masks": (MASKS_FILE,)}
+
+    def component(self, config: RunConfig):
+        return config.stages.geometry.teacher
 
     def params(self, config: RunConfig) -> dict[str, Any]:
         p = config.stages.geometry
-        return {"teacher": geometry_teacher_identity(with_resolved_paths(p.teacher, config)), "views": list(config.views.geometry)}
-
-    def code_modules(self, config: RunConfig) -> list[str]:
-        return [type(self).__module__, GEOMETRY_TEACHERS.backend_of(config.stages.geometry.teacher).module]
+        return {"teacher": geometry_teacher_identity(with_resolved_paths(p.teacher, config), self.unit_gpus(config)), "views": list(config.views.geometry)}
 
     def check(self, config: RunConfig, episodes) -> None:
         require_installed("stages.geometry.teacher.kind", GEOMETRY_TEACHERS, config.stages.geometry.teacher)
@@ -42,9 +46,10 @@ class GeometryStage(Stage):
         assert ep is not None
         p = ctx.config.stages.geometry
         teacher = make_geometry_teacher(with_resolved_paths(p.teacher, ctx.config))  # built once per worker process
+        check_precision(teacher, ctx.params["teacher"], self.field_path)
         views = ctx.params["views"]
         masks = read_masks(ctx.upstream["masks"])
-        frames = [ctx.source.frames(ep, v) for v in views]  # V x [T,H,W,3]
+        frames = decode_views(ctx.source, ep, views, p.teacher.prepare_workers)  # V x [T,H,W,3], cameras in parallel
         T = ep.length
         grids = [teacher.grid_map(*masks.shapes[v]) for v in views]
         atoms = [episode_atoms(masks, v, gm, range(T)) for v, gm in zip(views, grids)]
@@ -63,6 +68,7 @@ class GeometryStage(Stage):
             entities=masks.entities,
             episode=ep.episode_index,
             what="geometry teacher features",
+            workers=p.teacher.prepare_workers,
         )
         res.seal(ctx.upstream["masks"] / MASKS_FILE, T, len(views)).save(ctx.out_dir / ATOMS_FILE)
         return {"atoms": int(len(res.code)), "atoms_per_frame_view": round(len(res.code) / max(1, T * len(views)), 3)}

@@ -26,7 +26,8 @@ from ..math.atoms import entity_bits, partition_checksums, select_atoms, sum_ato
 from ..math.pooling import geometry_target_from_sums, motion_target_from_sums
 from ..math.schedule import clip_frames, subtask_of_frames
 from ..math.stats import Moments
-from .common import MASKS_FILE, SCOPES, AtomSums, read_annotation, read_atoms, read_mask_entities
+from .annotation_files import read_annotation
+from .common import MASKS_FILE, SCOPES, AtomSums, read_atoms, read_mask_entities
 
 OUTPUTS = {"geometry": "geometry.npz", "motion": "motion.npz"}
 
@@ -34,6 +35,7 @@ OUTPUTS = {"geometry": "geometry.npz", "motion": "motion.npz"}
 class PoolStage(Stage):
     name = "pool"
     version = "1"
+    reads = {"annotate": ("annotation.json",), "masks": ("masks.npz",), "geometry": ("atoms.npz",), "motion": ("atoms.npz",)}
 
     def params(self, config: RunConfig) -> dict[str, Any]:
         return {"geometry_views": list(config.views.geometry), "motion_view": config.views.motion,

@@ -130,6 +130,34 @@ def test_duplicated_row(rel_copy):
     assert any("1 rows are duplicated (first: episode 0 frame 7)" in x for x in f)
 
 
+def _regroup_rows(rel: Path, t, group_rows: int) -> None:
+    """rows.parquet rewritten from table t in small row groups (episodes span groups), manifest rehashed."""
+    os.chmod(rel / "rows.parquet", 0o644)
+    pq.write_table(t, rel / "rows.parquet", row_group_size=group_rows, compression="zstd")
+    rewrite_manifest(rel, lambda m: rehash(rel, "rows.parquet", m))
+
+
+def test_verify_reads_rows_row_group_by_row_group(rel_copy):
+    """Every check holds across row groups, with episodes split between groups; a row removed at
+    a group boundary and a key edited inside a later group are each named by episode and frame."""
+    import pyarrow as pa
+
+    t = pq.read_table(rel_copy / "rows.parquet")
+    _regroup_rows(rel_copy, t, 7)
+    assert pq.ParquetFile(rel_copy / "rows.parquet").num_row_groups > 10
+    rep = verify_release(rel_copy)
+    assert rep.ok, rep.describe()
+    _regroup_rows(rel_copy, pa.concat_tables([t.slice(0, 14), t.slice(15)]), 7)  # frame 14 of episode 0: the first row of a group
+    f = failed(verify_release(rel_copy))
+    assert any("exactly one row per source frame: 1 source frames have no row (first: episode 0 frame 14)" in x for x in f), f
+    ep1 = t["episode_index"].to_pylist().index(1)  # the first row of episode 1 (in a later group)
+    vals = t["index"].to_pylist()
+    vals[ep1 + 3] += 1000
+    _regroup_rows(rel_copy, t.set_column(t.schema.get_field_index("index"), "index", pa.array(vals, pa.int64())), 7)
+    f = failed(verify_release(rel_copy))
+    assert f == ["global index = episode start + frame: 1 rows, first: episode 1 frame 3"], f
+
+
 def _rewrite_episodes(rel: Path, column: str, episode: int, value, rehash_it: bool) -> None:
     import pyarrow as pa
 
@@ -263,6 +291,23 @@ def test_numpy_reader(demo_release):
     # an invalid row is exact zeros raw
     last = raw.get(0, raw.episode(0)["length"] - 1)
     assert not last["motion_valid_full"] and not last["motion_full"].any()
+    # a batch read gives the same values as row reads; columns come as NumPy (numbers, per-view lists) or Arrow (text)
+    pos = [len(std) - 1, 0, 5, 5, 17]
+    b = std.batch(pos)
+    for j, i in enumerate(pos):
+        row = std[i]
+        for k, v in row.items():
+            assert np.array_equal(v, b[k][j]) if isinstance(v, np.ndarray) else v == b[k][j], k
+    assert b["geometry_subtask"].dtype == np.float32 and b["index"].dtype == np.int64 and b["geometry_valid_full"].dtype == bool
+    with pytest.raises(IndexError):
+        std.batch([0, len(std)])
+    assert isinstance(std.column("index"), np.ndarray) and std.column("geometry_view_mass_full").shape == (len(std), 2)
+    assert std.column("subtask_text").to_pylist()[pos[2]] == std[pos[2]]["subtask_text"]
+    for i in range(0, len(std), 7):  # every key lookup agrees with the row position
+        r = std[i]
+        assert std.position(r["episode_index"], r["frame_index"]) == i and std.by_index(r["index"])["frame_index"] == r["frame_index"]
+    with pytest.raises(KeyError):
+        std.by_index(10**12)
 
 
 def test_torch_dataset_and_lerobot_join(demo_release, demo_src):

@@ -138,7 +138,7 @@ def export_lerobot(release: str | Path, dataset: str | Path, out: str | Path, ex
     reader = ReleaseReader(release, scopes=())
     _check_inputs(release, dataset, out, reader)
     positions = _release_by_episode(reader)
-    sub_idx, sub_text = reader.column("subtask_index"), reader.column("subtask_text")
+    sub_idx, sub_text = reader.column("subtask_index").tolist(), reader.column("subtask_text").to_pylist()  # NumPy, Arrow
     fingerprint = reader.manifest["release_fingerprint"]
 
     from .evidence import add_episode_metadata, add_frame_features, select_subset

@@ -6,15 +6,15 @@ episode (the VLM annotator samples at most 48) passes ``indices``: only those fr
 converted to RGB, and the decoder seeks to the keyframe before each one that lies further
 ahead than a short gap (LeRobot encodes a keyframe every 2 frames), so frames in between are
 not decoded at all. The frames are the same bytes as those of a whole-episode decode.
+PyAV and Pillow are imported by the calls that decode (planning imports this module and needs
+neither while hashes are cached).
 """
 
 from __future__ import annotations
 
 import io
 
-import av
 import numpy as np
-from PIL import Image
 
 from ..errors import DataError
 
@@ -25,6 +25,8 @@ def decode_video(path: str, start_s: float, length: int, fps: float, tolerance_s
     only those frames, in that order (duplicates allowed): uint8 [len(indices), H, W, 3]."""
     if indices is not None:
         return _decode_video_frames(path, start_s, length, fps, tolerance_s, episode, indices)
+    import av
+
     out: list[np.ndarray | None] = [None] * length
     end_s = start_s + (length - 1) / fps
     try:
@@ -64,6 +66,8 @@ def _decode_video_frames(path: str, start_s: float, length: int, fps: float, tol
     (keyframes far apart) it stops seeking and decodes on; where one lands past the wanted
     frame (a bad index) it decodes from the episode's start. A frame is matched by its
     timestamp, as in a whole decode, so the bytes are the same."""
+    import av
+
     want = sorted({int(i) for i in indices})
     if not want:
         raise DataError("no frames asked for", file=path, episode=episode)
@@ -129,6 +133,8 @@ def packet_digests(path: str, ranges: list[tuple[float, float]]) -> list[str]:
     starts = [ranges[i][0] for i in order]
     import bisect
 
+    import av
+
     try:
         with av.open(path) as container:
             stream = container.streams.video[0]
@@ -190,6 +196,8 @@ def decode_video_torchcodec(path: str, start_s: float, length: int, fps: float, 
 def decode_embedded_images(cells: list, *, file: str, episode: int, field: str, frame_numbers: list[int] | None = None) -> np.ndarray:
     """Images stored in parquet as {bytes, path} structs (HF datasets' Image feature) or raw bytes.
     ``frame_numbers``: the episode frame of each cell (errors name it; default 0, 1, ...)."""
+    from PIL import Image
+
     frames = []
     for i, cell in enumerate(cells):
         f = frame_numbers[i] if frame_numbers is not None else i

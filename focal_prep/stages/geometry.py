@@ -25,7 +25,7 @@ from .teacher_pass import decode_views, episode_atoms, run_teacher
 
 class GeometryStage(BackendStage):
     name = "geometry"
-    version = "2"
+    version = "3"  # 3: atoms.npz records the masks file and the partition checksums it was computed from (pool checks them)
     registry = GEOMETRY_TEACHERS
     field_path = "stages.geometry.teacher"
     decodes = True
@@ -70,5 +70,5 @@ class GeometryStage(BackendStage):
             what="geometry teacher features",
             workers=p.teacher.prepare_workers,
         )
-        res.save(ctx.out_dir / ATOMS_FILE)
+        res.seal(ctx.upstream["masks"] / MASKS_FILE, T, len(views)).save(ctx.out_dir / ATOMS_FILE)
         return {"atoms": int(len(res.code)), "atoms_per_frame_view": round(len(res.code) / max(1, T * len(views)), 3)}

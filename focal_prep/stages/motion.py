@@ -25,7 +25,7 @@ from .teacher_pass import episode_atoms, run_teacher
 
 class MotionStage(BackendStage):
     name = "motion"
-    version = "2"
+    version = "3"  # 3: atoms.npz records the masks file and the partition checksums it was computed from (pool checks them)
     registry = MOTION_TEACHERS
     field_path = "stages.motion.teacher"
     decodes = True
@@ -69,7 +69,7 @@ class MotionStage(BackendStage):
             workers=tp.prepare_workers,
         )
         res = _with_incomplete_anchors(res, atoms, complete, teacher.dim)
-        res.save(ctx.out_dir / ATOMS_FILE)
+        res.seal(ctx.upstream["masks"] / MASKS_FILE, T, 1).save(ctx.out_dir / ATOMS_FILE)
         return {"clips": int(complete.sum()), "atoms": int(len(res.code))}
 
 

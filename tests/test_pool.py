@@ -100,12 +100,13 @@ def test_a_boundary_edit_re_pools_one_episode_and_runs_no_teacher(demo_copy):
     assert run_plan(build_plan(cfg), progress=False).ok
     _set_start(cfg, 1, 1, 2)
     plan = build_plan(cfg)
-    assert _to_run(plan) == {"ingest": [], "annotate": ["ep_000001"], "masks": [], "geometry": [], "motion": [], "pool": ["ep_000001"],
+    # qc records the annotation's QA, so it re-runs too
+    assert _to_run(plan) == {"ingest": [], "annotate": ["ep_000001"], "masks": [], "qc": ["ep_000001"], "geometry": [], "motion": [], "pool": ["ep_000001"],
                              "stats": ["dataset"], "release": ["dataset"]}
     report = run_plan(build_plan(cfg, until="stats"), progress=False)  # (the release is immutable: a new one needs a new version)
     assert report.ok, report.describe()
     ran = sorted((r.stage, r.unit) for r in report.results)
-    assert ran == [("annotate", "ep_000001"), ("pool", "ep_000001"), ("stats", "dataset")]
+    assert ran == [("annotate", "ep_000001"), ("pool", "ep_000001"), ("qc", "ep_000001"), ("stats", "dataset")]
 
 
 def test_adding_an_audit_row_runs_nothing(demo_copy):

@@ -323,6 +323,16 @@ def visible_gpus() -> list[str]:
 # ----------------------------------------------------------------------------- local workers
 
 
+def one_blas_thread():
+    """NumPy's BLAS on one thread while units run: OpenBLAS's float sums depend on its thread
+    count, so a unit would give other bytes in-process (all cores), in a local worker and on
+    Ray (one thread per task). Set once per process from one thread, never per call (changing
+    it while another thread is inside OpenBLAS can hang that thread)."""
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=1, user_api="blas")
+
+
 def _worker_main(conn: Any, gpu: str | None, threads: int) -> None:
     """A worker process: runs the units its parent sends, each on a thread of its own (the
     parent sends a worker more than one unit only for stages that run several at once), and
@@ -332,6 +342,7 @@ def _worker_main(conn: Any, gpu: str | None, threads: int) -> None:
     if gpu is not None:
         os.environ["CUDA_VISIBLE_DEVICES"] = gpu  # before anything here touches CUDA
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    one_blas_thread()  # for the worker's life (NumPy is imported by now: the variable above is too late for it)
     try:
         import cv2
 

@@ -40,7 +40,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from ..errors import ConfigError
-from .executors import Executor, UnitResult, UnitTask, run_unit_logged
+from .executors import Executor, UnitResult, UnitTask, one_blas_thread, run_unit_logged
 from .stage import Resources, StageSpec
 from .store import RECORD
 
@@ -71,6 +71,7 @@ def run_unit_on_ray(task: UnitTask, attempt: int, cpus: float = 1) -> UnitResult
     global _THREADS_SET
     if not _THREADS_SET:
         _THREADS_SET = True
+        one_blas_thread()  # for the worker's life: the same bytes as a local run
         try:
             import cv2
 
@@ -94,6 +95,7 @@ class UnitActor:
 
     def __init__(self, cpus: float = 1) -> None:
         self.cpus = cpus
+        one_blas_thread()  # before its unit threads start (never changed while they run)
 
     def run(self, task: UnitTask, episodes: list, attempt: int) -> UnitResult:
         return run_unit_shared(task, episodes, attempt, self.cpus)

@@ -138,7 +138,10 @@ def run_plan(plan: Plan, executor: Executor | None = None, progress: bool = True
     ttl = lease_ttl_s if lease_ttl_s is not None else cfg_exec.lease_ttl_s
     retries = max_retries if max_retries is not None else cfg_exec.max_retries
     interrupt = _Interrupt()
-    with interrupt, RunLease(plan.store.root, ttl, command=" ".join(sys.argv[:4])) as lease:
+    from .executors import one_blas_thread
+
+    # units in this process (serial executor) use one BLAS thread, as in workers: the same bytes
+    with interrupt, one_blas_thread(), RunLease(plan.store.root, ttl, command=" ".join(sys.argv[:4])) as lease:
         setattr(executor, "interrupt", interrupt)
         sched = _Scheduler(plan, executor, progress, wait_poll_s, lease, interrupt, retries, retry_backoff_s)
         try:

@@ -3,9 +3,9 @@
 They are *not* VGGT or Track4World. They exist so that the whole pipeline, its coverage
 math and its release format run and are tested end to end on a laptop, with features that
 respond to what the mask selects (appearance for geometry, optical flow for motion).
-Deterministic: fixed seeded projections, single-threaded OpenCV flow, and the projections'
-matrix products on one BLAS thread (OpenBLAS's float32 sums depend on its thread count, so a
-run in-process, in local workers and on Ray would otherwise differ in the last bits).
+Deterministic: fixed seeded projections, single-threaded OpenCV flow; the engine runs units
+with one BLAS thread (`engine.executors.one_blas_thread`), since OpenBLAS's sums depend on
+its thread count.
 """
 
 from __future__ import annotations
@@ -17,13 +17,6 @@ import numpy as np
 from ..hashing import sha256_bytes
 from ..math.coverage import GridMap
 from .preprocess import Track4WorldPreprocess, VGGTPreprocess
-
-
-def one_blas_thread():
-    """A context in which NumPy's BLAS uses one thread (for byte-identical products)."""
-    from threadpoolctl import threadpool_limits
-
-    return threadpool_limits(limits=1, user_api="blas")
 
 
 def _projection(n_in: int, n_out: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -89,10 +82,6 @@ class PatchStatsGeometryTeacher:
         return [[self.pre.apply(frames[b, v]) for v in range(frames.shape[1])] for b in range(frames.shape[0])]
 
     def forward(self, prepared: list[list[np.ndarray]]) -> np.ndarray:
-        with one_blas_thread():
-            return self._forward(prepared)
-
-    def _forward(self, prepared: list[list[np.ndarray]]) -> np.ndarray:
         B, V = len(prepared), len(prepared[0])
         out: np.ndarray | None = None
         for b in range(B):
@@ -174,8 +163,7 @@ class DISFlowMotionTeacher:
         rr, cc = np.meshgrid((np.arange(n) + 0.5) / n, (np.arange(n) + 0.5) / n, indexing="ij")
         feats = np.concatenate([*parts, color, rr[..., None], cc[..., None]], axis=-1).reshape(n * n, -1).astype(np.float32)
         W, b = self._proj(feats.shape[1])
-        with one_blas_thread():
-            return np.tanh(feats @ W + b).astype(np.float32)
+        return np.tanh(feats @ W + b).astype(np.float32)
 
     def features(self, clip: np.ndarray) -> np.ndarray:
         return self.forward(self.prepare(clip))

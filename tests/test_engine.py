@@ -22,7 +22,7 @@ def statuses(plan) -> dict[str, dict[str, int]]:
 
 def test_stage_specs_form_the_pipeline():
     names = [s.name for s in load_stage_specs()]
-    assert names == ["ingest", "annotate", "masks", "geometry", "motion", "pool", "stats", "release"]
+    assert names == ["ingest", "annotate", "masks", "qc", "geometry", "motion", "pool", "stats", "release"]
     specs = load_stage_specs()
     assert select_stages(specs, "geometry", None)[0] == ["ingest", "masks", "geometry"]  # teachers never wait for annotations
     assert select_stages(specs, "pool", None)[0] == ["ingest", "annotate", "masks", "geometry", "motion", "pool"]
@@ -154,8 +154,8 @@ def test_bad_episode_is_reported_or_excluded(demo_copy):
     report = run_plan(build_plan(cfg, until="pool"), progress=False)
     assert not report.ok
     assert len(report.failures) == 1 and "episode 1" in report.failures[0].message and "backwards" in report.failures[0].message
-    # a failure blocks only what reads it: episode 1's pool unit, not its masks or teachers
-    assert [b[:2] for b in report.blocked] == [("pool", "ep_000001")]
+    # a failure blocks only what reads it: episode 1's qc and pool units, not its masks or teachers
+    assert sorted(b[:2] for b in report.blocked) == [("pool", "ep_000001"), ("qc", "ep_000001")]
     assert {("masks", 1), ("geometry", 1), ("motion", 1)} <= {(r.stage, r.episode) for r in report.results if r.status == "ok"}
     excl = cfg.model_copy(update={"on_bad_episode": "exclude"})
     report = run_plan(build_plan(excl, until="stats"), progress=False)

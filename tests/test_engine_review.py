@@ -96,11 +96,13 @@ def test_an_exclusion_after_a_later_stage_finished_leaves_the_release_cached(fin
 
 
 def _dead(pid: int) -> bool:
-    """Gone, or a zombie (a killed worker stays one until its parent joins it)."""
+    """Dead as its parent (this process) sees it: waitable, not yet reaped (WNOWAIT leaves it
+    to the executor). /proc's "Z" is not enough: a killed multi-threaded process shows its
+    leader as a zombie while its other threads still exit, and waitpid does not return it yet."""
     try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] in ("Z", "X")
-    except OSError:
-        return True
+        return os.waitid(os.P_PID, pid, os.WEXITED | os.WNOHANG | os.WNOWAIT) is not None
+    except ChildProcessError:
+        return True  # already reaped
 
 
 def test_a_worker_that_died_while_idle_charges_no_unit_a_retry(demo_copy):

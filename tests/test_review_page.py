@@ -228,9 +228,9 @@ def test_review_flow_in_the_browser(browser, synthetic_run, synthetic_server):
     assert page.locator("#status").inner_text() == "edited"
     page.wait_for_selector("#plan-units li", timeout=120_000)  # the page asks for the dry-run plan after the decision
     shown = {li.get_attribute("data-stage") + " " + li.get_attribute("data-unit") for li in page.locator("#plan-units li").all()}
-    assert shown == {"annotate ep_000001", "pool ep_000001"}
+    assert shown == {"annotate ep_000001", "qc ep_000001", "pool ep_000001"}  # qc records the annotation's QA
     # the command line agrees: annotate and pool of episode 1, the dataset-level stages, nothing else
-    assert planned_runs(synthetic_run) == {"annotate ep_000001", "pool ep_000001", "stats dataset", "release dataset"}
+    assert planned_runs(synthetic_run) == {"annotate ep_000001", "qc ep_000001", "pool ep_000001", "stats dataset", "release dataset"}
 
     page.click("#run-episode")  # the page runs what it showed
     page.wait_for_selector("#job[data-state]", timeout=300_000)

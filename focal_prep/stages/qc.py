@@ -391,12 +391,15 @@ def _sidecar_views(config: RunConfig) -> dict[str, dict[str, Any]]:
         return {}  # the masks stage names the broken sidecar
 
 
+CALIBRATION_OFF = "none"
+
+
 def resolve_calibration(config: RunConfig, views: list[str]) -> dict[str, Any] | None:
     """Where this run's camera calibration comes from (docs/qc.md): its source and settings,
     each field from stages.qc.calibration, else a replay mask source, else a sim-events
     annotator (raw states) or a sim sidecar's meta.json (cameras, orientation)."""
     c = config.stages.qc.calibration
-    if c.source == "none":
+    if c.source == CALIBRATION_OFF:  # stages.qc.calibration's own setting, not a backend name
         return None
     m, a = config.stages.masks, config.stages.annotate
     replay = m if getattr(m, "source", None) == "replay" else None

@@ -87,10 +87,7 @@ def make_faults_demo(out: Path, size: int = 64, seed: int = 0) -> Path:
         shutil.rmtree(out)
     out.mkdir(parents=True)
     features = {
-        "image": {"dtype": "video", "shape": (size, size, 3), "names": ["height", "width", "channel"]},
-        "wrist_image": {"dtype": "video", "shape": (size, size, 3), "names": ["height", "width", "channel"]},
-        "state": {"dtype": "float32", "shape": (8,), "names": None},
-        "actions": {"dtype": "float32", "shape": (7,), "names": None},
+        **synthetic.dataset_features(size),
         "acquisition_time": {"dtype": "float64", "shape": (1,), "names": None},
         "next.success": {"dtype": "bool", "shape": (1,), "names": None},
     }

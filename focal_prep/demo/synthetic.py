@@ -196,6 +196,16 @@ def generate(episodes_per_task: int, seed: int, speed_factor: float = 1.0) -> li
     return out
 
 
+def dataset_features(size: int) -> dict[str, dict]:
+    """The synthetic tabletop's LeRobot features: two camera videos, state and actions."""
+    return {
+        "image": {"dtype": "video", "shape": (size, size, 3), "names": ["height", "width", "channel"]},
+        "wrist_image": {"dtype": "video", "shape": (size, size, 3), "names": ["height", "width", "channel"]},
+        "state": {"dtype": "float32", "shape": (8,), "names": None},
+        "actions": {"dtype": "float32", "shape": (7,), "names": None},
+    }
+
+
 def make_synthetic_demo(out: Path, episodes_per_task: int = 2, size: int = 128, seed: int = 0, write_config: bool = True, speed_factor: float = 1.0) -> Path:
     """Write dataset/, sidecar/, ground_truth.json (and, with ``write_config``, tasks.yaml and
     run.yaml) under ``out``. The shipped instance (demo/synthetic) is written without the
@@ -208,12 +218,7 @@ def make_synthetic_demo(out: Path, episodes_per_task: int = 2, size: int = 128, 
     if out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True)
-    features = {
-        "image": {"dtype": "video", "shape": (size, size, 3), "names": ["height", "width", "channel"]},
-        "wrist_image": {"dtype": "video", "shape": (size, size, 3), "names": ["height", "width", "channel"]},
-        "state": {"dtype": "float32", "shape": (8,), "names": None},
-        "actions": {"dtype": "float32", "shape": (7,), "names": None},
-    }
+    features = dataset_features(size)
     ds = LeRobotDataset.create("focal-prep/synthetic-demo", fps=FPS, features=features, root=out / "dataset", use_videos=True)
     gt: dict[str, list] = {}
     meta_eps = {}
